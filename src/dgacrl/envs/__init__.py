@@ -1,0 +1,14 @@
+"""MuJoCo environments: scene, embodiments (Franka, human hand), tasks, observations, wrappers.
+
+``import dgacrl.envs`` registers the Gymnasium IDs (``dgacrl/FrankaBox-v0``, ``dgacrl/HandBox-v0``).
+"""
+
+from dgacrl.envs.manip_env import ManipulationEnv
+from dgacrl.envs.observation import TOKEN_DIM, ObservationConfig
+from dgacrl.envs.registry import EMBODIMENTS, TASKS, env_id, make_env, register_envs
+from dgacrl.envs.torchrl_env import make_torchrl_env
+
+register_envs()
+
+__all__ = ["ManipulationEnv", "ObservationConfig", "TOKEN_DIM", "TASKS", "EMBODIMENTS", "env_id",
+           "make_env", "make_torchrl_env", "register_envs"]

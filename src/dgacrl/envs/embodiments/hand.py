@@ -1,0 +1,112 @@
+"""The floating "human hand": the embodiment that records the human-video corpus.
+
+A mocap target is welded to a free-floating palm (so the palm is a dynamic body that pushes objects and
+feels contacts) with a broad thumb and a slim two-segment index finger that slide towards each other,
+coupled by an equality constraint and driven by one position actuator. Its geometry is deliberately
+unlike a parallel-jaw gripper: a wide flat palm, fingers of different length and thickness.
+
+The wrist command is tracked exactly by the mocap body (no IK); closure c in [0, 1] drives the fingers.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from dgacrl.envs.embodiments.base import Embodiment, Workspace, top_down_rotation
+
+PREFIX = "hand/"
+FINGER_TRAVEL = 0.045  # m each finger moves from open (c = 0) to closed (c = 1)
+FINGER_Y = 0.058  # open finger offset from the grasp axis
+PALM_OFFSET = 0.075  # palm centre sits this far behind the grasp point along -z (grasp frame)
+HOME_POS = np.array([0.45, 0.0, 0.35])
+SKIN = [0.87, 0.68, 0.56, 1.0]
+
+
+class Hand(Embodiment):
+    """Mocap-driven two-finger hand; the first hand slot of the action drives it."""
+
+    name = "hand"
+    workspace = Workspace(low=(0.05, -0.55, 0.012), high=(0.95, 0.55, 0.6))
+    grasp_site = PREFIX + "grasp"
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        world = spec.worldbody
+        home_quat = _quat(top_down_rotation())
+        mocap = world.add_body(name=PREFIX + "mocap", mocap=True, pos=list(HOME_POS), quat=list(home_quat))
+        mocap.add_site(name=PREFIX + "target", size=[0.005] * 3, rgba=[0, 1, 0, 0], group=4)
+
+        palm = world.add_body(name=PREFIX + "palm", pos=list(HOME_POS), quat=list(home_quat), gravcomp=1.0)
+        palm.add_freejoint(name=PREFIX + "root")
+        palm.add_site(name=self.grasp_site, size=[0.006] * 3, rgba=[1, 0, 0, 0], group=4)
+        geom = dict(rgba=SKIN, friction=[1.2, 0.01, 0.0002], condim=4, solref=[0.01, 1.0])
+        palm.add_geom(name=PREFIX + "palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.04, 0.05, 0.014],
+                      pos=[0, 0, -PALM_OFFSET], mass=0.35, **geom)
+        palm.add_geom(name=PREFIX + "knuckles", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.016, 0.04, 0],
+                      pos=[0, 0, -PALM_OFFSET + 0.014], quat=[0.7071068, 0.7071068, 0, 0], mass=0.05, **geom)
+        # Thumb: short and thick, on -y. Index: long and slim with a fingertip pad, on +y.
+        thumb = palm.add_body(name=PREFIX + "thumb", pos=[0, -FINGER_Y, 0], gravcomp=1.0)
+        thumb.add_joint(name=PREFIX + "thumb", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
+                        range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
+        thumb.add_geom(name=PREFIX + "thumb", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.014, 0, 0],
+                       fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0.004, 0.012], mass=0.04, **geom)
+        index = palm.add_body(name=PREFIX + "index", pos=[0, FINGER_Y, 0], gravcomp=1.0)
+        index.add_joint(name=PREFIX + "index", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, -1, 0],
+                        range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
+        index.add_geom(name=PREFIX + "index_proximal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.009, 0, 0],
+                       fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0, -0.01], mass=0.02, **geom)
+        index.add_geom(name=PREFIX + "index_distal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0105, 0, 0],
+                       fromto=[0, 0, -0.01, 0, -0.004, 0.016], mass=0.01, **geom)
+
+        spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1=PREFIX + "mocap", name2=PREFIX + "palm",
+                          objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.01, 1.0],
+                          solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
+        spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1=PREFIX + "index", name2=PREFIX + "thumb",
+                          objtype=mujoco.mjtObj.mjOBJ_JOINT)
+        spec.add_actuator(name=PREFIX + "fingers", target=PREFIX + "thumb",
+                          trntype=mujoco.mjtTrn.mjTRN_JOINT, gainprm=[300] + [0] * 9,
+                          biasprm=[0, -300, -10] + [0] * 7,
+                          biastype=mujoco.mjtBias.mjBIAS_AFFINE, gaintype=mujoco.mjtGain.mjGAIN_FIXED,
+                          ctrlrange=[0, FINGER_TRAVEL], ctrllimited=True, forcerange=[-12, 12],
+                          forcelimited=True)
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        self._site_id = model.site(self.grasp_site).id
+        self._mocap_id = int(model.body_mocapid[model.body(PREFIX + "mocap").id])
+        root = model.joint(PREFIX + "root").id
+        self._root_qadr = int(model.jnt_qposadr[root])
+        self._root_dadr = int(model.jnt_dofadr[root])
+        self._finger_qadr = np.array([model.jnt_qposadr[model.joint(PREFIX + j).id] for j in ("thumb", "index")])
+        self._finger_act = model.actuator(PREFIX + "fingers").id
+        bodies = {model.body(PREFIX + b).id for b in ("palm", "thumb", "index")}
+        self._geom_ids = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in bodies])
+        self._home_pos = HOME_POS.copy()
+        self._home_rot = top_down_rotation()
+
+    def reset(self, model, data, rng) -> None:
+        quat = _quat(self._home_rot)
+        data.mocap_pos[self._mocap_id] = self._home_pos
+        data.mocap_quat[self._mocap_id] = quat
+        data.qpos[self._root_qadr:self._root_qadr + 3] = self._home_pos
+        data.qpos[self._root_qadr + 3:self._root_qadr + 7] = quat
+        data.qvel[self._root_dadr:self._root_dadr + 6] = 0.0
+        data.qpos[self._finger_qadr] = 0.0
+        data.ctrl[self._finger_act] = 0.0
+
+    def command(self, model, data, pos, rot, closure) -> None:
+        data.mocap_pos[self._mocap_id] = pos
+        data.mocap_quat[self._mocap_id] = _quat(rot)
+        data.ctrl[self._finger_act] = FINGER_TRAVEL * float(np.clip(closure, 0.0, 1.0))
+
+    def closure(self, model, data) -> float:
+        return float(np.clip(np.mean(data.qpos[self._finger_qadr]) / FINGER_TRAVEL, 0.0, 1.0))
+
+    @property
+    def contact_geom_ids(self) -> np.ndarray:
+        return self._geom_ids
+
+
+def _quat(rot: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot, dtype=float).reshape(-1))
+    return quat

@@ -1,0 +1,63 @@
+"""Registries of tasks and embodiments, ``make_env`` and the Gymnasium IDs ``dgacrl/<Robot><Task>-v0``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gymnasium as gym
+
+from dgacrl.envs.embodiments.base import Embodiment
+from dgacrl.envs.embodiments.franka import Franka
+from dgacrl.envs.embodiments.hand import Hand
+from dgacrl.envs.manip_env import ManipulationEnv
+from dgacrl.envs.observation import ObservationConfig
+from dgacrl.envs.tasks.base import Task
+from dgacrl.envs.tasks.box import BoxConfig, BoxTask
+
+#: task name -> (factory(**task_kwargs) -> Task, embodiments it runs on)
+TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
+    "box": (lambda **kw: BoxTask(BoxConfig(**kw)), ("franka", "hand")),
+}
+EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
+    "franka": Franka,
+    "hand": Hand,
+}
+_ROBOT_NAMES = {"franka": "Franka", "hand": "Hand", "stretch": "Stretch"}
+
+
+def env_id(task: str, embodiment: str) -> str:
+    """Gymnasium ID of a (task, embodiment) pair, e.g. ``dgacrl/FrankaBox-v0``."""
+    return f"dgacrl/{_ROBOT_NAMES[embodiment]}{task.capitalize()}-v0"
+
+
+def make_env(task: str = "box", embodiment: str = "franka", seed: int | None = None,
+             task_kwargs: dict | None = None, obs: ObservationConfig | dict | None = None,
+             **env_kwargs) -> ManipulationEnv:
+    """Build the gymnasium environment of ``task`` on ``embodiment``.
+
+    ``task_kwargs`` override the task's config (e.g. ``{"max_steps": 80}``), ``obs`` the observation
+    config (``ObservationConfig`` fields), ``env_kwargs`` go to ``ManipulationEnv`` (``n_substeps``,
+    ``render_mode``, ...). With ``seed`` the first ``reset()`` is seeded.
+    """
+    if task not in TASKS:
+        raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
+    factory, allowed = TASKS[task]
+    if embodiment not in EMBODIMENTS:
+        raise ValueError(f"Unknown embodiment {embodiment!r}; choose one of {sorted(EMBODIMENTS)}.")
+    if embodiment not in allowed:
+        raise ValueError(f"Task {task!r} runs on {allowed}, not on {embodiment!r}.")
+    obs_cfg = obs if isinstance(obs, ObservationConfig) else ObservationConfig(**(obs or {}))
+    env = ManipulationEnv(factory(**(task_kwargs or {})), EMBODIMENTS[embodiment](), obs=obs_cfg, **env_kwargs)
+    if seed is not None:
+        env.reset(seed=seed)
+    return env
+
+
+def register_envs() -> None:
+    """Register ``dgacrl/<Robot><Task>-v0`` for every (task, embodiment) pair (idempotent)."""
+    for task, (_, embodiments) in TASKS.items():
+        for emb in embodiments:
+            name = env_id(task, emb)
+            if name not in gym.registry:
+                gym.register(id=name, entry_point="dgacrl.envs.registry:make_env",
+                             kwargs={"task": task, "embodiment": emb}, disable_env_checker=True)

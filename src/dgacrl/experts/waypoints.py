@@ -1,0 +1,133 @@
+"""Waypoint state machines: the scripted demonstrators standing in for teleoperation.
+
+An expert is a list of ``Phase``s. Each phase names a wrist waypoint (position, yaw of a top-down grasp
+frame, closure) computed from the *observation* only (object tokens + wrist state), so the same expert
+drives every embodiment through the embodiment-agnostic action. The commanded pose moves towards the
+waypoint at a bounded speed; a phase ends when the measured wrist is within ``tol`` of its waypoint
+(and at least ``hold`` steps have passed), or after ``timeout`` steps.
+
+Noise (``noise`` ≥ 0, dimensionless, 0 = perfect): each phase's waypoint gets a persistent offset
+(std ``noise * pos_std`` m in xy, half that in z; yaw std ``noise * yaw_std`` rad), every step a small
+jitter, and phase durations vary — the errors of a human teleoperator, not of a broken controller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dgacrl import keys
+from dgacrl.envs.embodiments.base import top_down_rotation
+from dgacrl.geometry import pack_action_np, pack_hand_np
+
+#: waypoint function: observation -> (position [3], yaw or None to keep the current yaw, closure)
+WaypointFn = Callable[[dict], tuple[np.ndarray, "float | None", float]]
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    waypoint: WaypointFn
+    tol: float = 0.012  # m
+    hold: int = 0  # minimum steps in the phase
+    timeout: int = 40  # steps
+    max_step: float = 0.03  # m of commanded motion per control step
+    noisy: bool = True  # apply the persistent waypoint offset
+    group: str | None = None  # phases of one group share their offset (e.g. descend and close)
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    pos_std: float = 0.02  # m per unit noise, persistent per phase
+    jitter_std: float = 0.004  # m per unit noise, per step
+    yaw_std: float = 0.25  # rad per unit noise
+    hold_jitter: int = 2  # ± steps per unit noise
+
+
+def token_pose(obs: dict, index: int) -> tuple[np.ndarray, float]:
+    """Position [3] and yaw (rad) of object token ``index`` (from its continuous-6D orientation)."""
+    tok = np.asarray(obs[keys.TOKENS][index], dtype=np.float64)
+    return tok[0:3].copy(), float(np.arctan2(tok[4], tok[3]))
+
+
+def grasp_yaw(object_yaw: float, symmetry: float = np.pi / 2, reference: float = 0.0) -> float:
+    """The yaw among ``object_yaw + k * symmetry`` closest to ``reference`` (a symmetric object)."""
+    k = np.round((reference - object_yaw) / symmetry)
+    return float(object_yaw + k * symmetry)
+
+
+class WaypointExpert:
+    """Runs ``phases`` in order; ``act(obs) -> [20]`` action. ``reset()`` starts a new episode."""
+
+    def __init__(self, phases: list[Phase], noise: float = 0.0, seed: int | None = None,
+                 noise_model: NoiseModel = NoiseModel()):
+        if noise < 0:
+            raise ValueError(f"noise must be >= 0, got {noise=}")
+        self.phases, self.noise, self.noise_model = phases, float(noise), noise_model
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        n, nm = self.noise, self.noise_model
+        groups: dict[str, tuple[np.ndarray, float]] = {}
+        for p in self.phases:
+            if (p.group or p.name) not in groups:
+                groups[p.group or p.name] = (
+                    self.rng.normal(0, n * nm.pos_std, 3) * np.array([1.0, 1.0, 0.5]),
+                    float(self.rng.normal(0, n * nm.yaw_std)))
+        self._offsets = [groups[p.group or p.name] if p.noisy else (np.zeros(3), 0.0) for p in self.phases]
+        self._holds = [max(0, p.hold + int(self.rng.integers(-nm.hold_jitter, nm.hold_jitter + 1) * min(n, 1.0)))
+                       for p in self.phases]
+        self.phase = 0
+        self._steps_in_phase = 0
+        self._cmd_pos: np.ndarray | None = None
+        self._cmd_yaw = 0.0
+
+    @property
+    def done(self) -> bool:
+        return self.phase >= len(self.phases)
+
+    @property
+    def phase_name(self) -> str:
+        return self.phases[min(self.phase, len(self.phases) - 1)].name
+
+    def act(self, obs: dict) -> np.ndarray:
+        wrist = np.asarray(obs[keys.WRIST], dtype=np.float64)
+        if self._cmd_pos is None:
+            self._cmd_pos = wrist[0:3].copy()
+            self._cmd_yaw = float(np.arctan2(wrist[4], wrist[3]))
+        phase = self.phases[min(self.phase, len(self.phases) - 1)]
+        target, yaw, closure = self._target(obs, min(self.phase, len(self.phases) - 1))
+        # Phase transition on the measured wrist.
+        if not self.done:
+            self._steps_in_phase += 1
+            reached = np.linalg.norm(wrist[0:3] - target) < phase.tol
+            if (reached and self._steps_in_phase >= self._holds[self.phase]) or \
+                    self._steps_in_phase >= phase.timeout:
+                self.phase += 1
+                self._steps_in_phase = 0
+        # Bounded-speed command towards the waypoint (+ per-step jitter).
+        delta = target - self._cmd_pos
+        dist = np.linalg.norm(delta)
+        if dist > phase.max_step:
+            delta *= phase.max_step / dist
+        self._cmd_pos = self._cmd_pos + delta
+        dyaw = np.clip(_wrap(yaw - self._cmd_yaw), -0.25, 0.25)
+        self._cmd_yaw += dyaw
+        jitter = self.rng.normal(0, self.noise * self.noise_model.jitter_std, 3)
+        hand = pack_hand_np(self._cmd_pos + jitter, top_down_rotation(self._cmd_yaw), closure)
+        return pack_action_np([hand]).astype(np.float32)
+
+    def _target(self, obs: dict, i: int) -> tuple[np.ndarray, float, float]:
+        pos, yaw, closure = self.phases[i].waypoint(obs)
+        off_pos, off_yaw = self._offsets[i]
+        yaw = self._cmd_yaw if yaw is None else yaw + off_yaw
+        return np.asarray(pos, dtype=np.float64) + off_pos, yaw, closure
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)

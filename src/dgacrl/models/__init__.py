@@ -1,0 +1,1 @@
+"""Neural models of dgacrl (flow-matching policy / dynamics heads) and their pure math helpers."""
