@@ -62,9 +62,9 @@ class ManipulationEnv(gym.Env):
         lz, lp, hp = obs.max_tokens, obs.n_points, obs.history
         obs_spaces = {
             keys.TOKENS: spaces.Box(-np.inf, np.inf, (lz, TOKEN_DIM), np.float32),
-            keys.TOKEN_MASK: spaces.MultiBinary(lz),
+            keys.TOKEN_MASK: spaces.Box(0, 1, (lz,), bool),
             keys.POINTS: spaces.Box(-np.inf, np.inf, (lp, hp, 3), np.float32),
-            keys.POINT_VISIBLE: spaces.MultiBinary((lp, hp)),
+            keys.POINT_VISIBLE: spaces.Box(0, 1, (lp, hp), bool),
             keys.WRIST: spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
         }
         if obs.pixels:

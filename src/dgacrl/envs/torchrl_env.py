@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from torchrl.data import Binary, Composite, Unbounded
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import GymWrapper
 from torchrl.envs.gym_like import default_info_dict_reader
 
@@ -13,16 +13,16 @@ from dgacrl import keys
 def make_torchrl_env(task: str = "box", embodiment: str = "franka", seed: int | None = None,
                      device: str | torch.device = "cpu", **kwargs) -> GymWrapper:
     """``make_env(...)`` wrapped by TorchRL's ``GymWrapper``; ``success``, ``subgoal``, ``invalid``
-    and ``clipped`` from ``info`` are written to the step TensorDict (shape ``[1]`` each)."""
+    and ``clipped`` from ``info`` are written to the step TensorDict (scalars)."""
     from dgacrl.envs.registry import make_env
 
     env = GymWrapper(make_env(task=task, embodiment=embodiment, **kwargs), device=device)
     info_spec = Composite(
         {
-            keys.SUCCESS: Binary(n=1, shape=(1,), dtype=torch.bool),
-            keys.SUBGOAL: Unbounded(shape=(1,), dtype=torch.int64),
-            keys.INVALID: Binary(n=1, shape=(1,), dtype=torch.bool),
-            keys.CLIPPED: Binary(n=1, shape=(1,), dtype=torch.bool),
+            keys.SUCCESS: Unbounded(shape=(), dtype=torch.bool),
+            keys.SUBGOAL: Unbounded(shape=(), dtype=torch.int64),
+            keys.INVALID: Unbounded(shape=(), dtype=torch.bool),
+            keys.CLIPPED: Unbounded(shape=(), dtype=torch.bool),
         }
     )
     env.set_info_dict_reader(default_info_dict_reader(list(keys.INFO_KEYS), spec=info_spec))

@@ -56,7 +56,7 @@ def box_phases(cfg: BoxConfig = BoxConfig(), hover: float = 0.1, carry_height: f
         Phase("descend", at_object, tol=0.006, timeout=20, max_step=0.02, group="grasp"),
         Phase("close", close, tol=1.0, hold=5, timeout=8, group="grasp"),
         Phase("lift", lift, tol=0.02, timeout=20, max_step=0.03, noisy=False),
-        Phase("transport", over_box, tol=0.02, timeout=40, max_step=0.035, group="place"),
+        Phase("transport", over_box, tol=0.02, timeout=40, max_step=0.025, group="place"),
         Phase("lower", into_box, tol=0.01, timeout=20, max_step=0.025, group="place"),
         Phase("release", release, tol=1.0, hold=4, timeout=6, group="place"),
         Phase("retreat", retreat, tol=0.02, timeout=1000, max_step=0.03, noisy=False),

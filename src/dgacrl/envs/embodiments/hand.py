@@ -39,7 +39,7 @@ class Hand(Embodiment):
         palm = world.add_body(name=PREFIX + "palm", pos=list(HOME_POS), quat=list(home_quat), gravcomp=1.0)
         palm.add_freejoint(name=PREFIX + "root")
         palm.add_site(name=self.grasp_site, size=[0.006] * 3, rgba=[1, 0, 0, 0], group=4)
-        geom = dict(rgba=SKIN, friction=[1.2, 0.01, 0.0002], condim=4, solref=[0.01, 1.0])
+        geom = dict(rgba=SKIN, friction=[1.5, 0.02, 0.0005], condim=6, solref=[0.01, 1.0])
         palm.add_geom(name=PREFIX + "palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.04, 0.05, 0.014],
                       pos=[0, 0, -PALM_OFFSET], mass=0.35, **geom)
         palm.add_geom(name=PREFIX + "knuckles", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.016, 0.04, 0],
@@ -67,7 +67,7 @@ class Hand(Embodiment):
                           trntype=mujoco.mjtTrn.mjTRN_JOINT, gainprm=[300] + [0] * 9,
                           biasprm=[0, -300, -10] + [0] * 7,
                           biastype=mujoco.mjtBias.mjBIAS_AFFINE, gaintype=mujoco.mjtGain.mjGAIN_FIXED,
-                          ctrlrange=[0, FINGER_TRAVEL], ctrllimited=True, forcerange=[-12, 12],
+                          ctrlrange=[0, FINGER_TRAVEL], ctrllimited=True, forcerange=[-30, 30],
                           forcelimited=True)
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
