@@ -49,14 +49,14 @@ class Hand(Embodiment):
         thumb.add_joint(name=PREFIX + "thumb", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
                         range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
         thumb.add_geom(name=PREFIX + "thumb", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.014, 0, 0],
-                       fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0.004, 0.012], mass=0.04, **geom)
+                       fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0.004, 0.0], mass=0.04, **geom)
         index = palm.add_body(name=PREFIX + "index", pos=[0, FINGER_Y, 0], gravcomp=1.0)
         index.add_joint(name=PREFIX + "index", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, -1, 0],
                         range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
         index.add_geom(name=PREFIX + "index_proximal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.009, 0, 0],
                        fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0, -0.01], mass=0.02, **geom)
         index.add_geom(name=PREFIX + "index_distal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0105, 0, 0],
-                       fromto=[0, 0, -0.01, 0, -0.004, 0.016], mass=0.01, **geom)
+                       fromto=[0, 0, -0.01, 0, -0.004, 0.004], mass=0.01, **geom)
 
         spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1=PREFIX + "mocap", name2=PREFIX + "palm",
                           objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.01, 1.0],

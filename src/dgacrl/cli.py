@@ -1,0 +1,83 @@
+"""The ``dgacrl`` command: ``dgacrl [COMMAND] [hydra overrides...]``.
+
+Commands (each a Hydra config in ``conf/``):
+  demo             (default) scripted expert on Box for each embodiment: success rates + rollout videos
+  expert-success   expert success table over embodiments × noise levels
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+
+@dataclass(frozen=True)
+class Command:
+    config_name: str
+    run: Callable[[object], object]
+    schema: type
+
+
+def _commands() -> dict[str, Command]:
+    from dgacrl.config import DemoConfig, ExpertSuccessConfig
+    from dgacrl.eval.expert_jobs import run_demo, run_expert_success
+
+    return {
+        "demo": Command("demo", run_demo, DemoConfig),
+        "expert-success": Command("expert_success", run_expert_success, ExpertSuccessConfig),
+    }
+
+
+def conf_dir() -> str:
+    """The Hydra config directory: ``$DGACRL_CONF`` or the repository's ``conf/``."""
+    path = os.environ.get("DGACRL_CONF") or os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise FileNotFoundError(
+            f"Hydra config directory not found at {path}. Install dgacrl from its repository "
+            "(`pip install -e .`) or set DGACRL_CONF to the repository's conf/ directory."
+        )
+    return path
+
+
+def to_typed(cfg: DictConfig, schema: type):
+    """Hydra config → validated dataclass instance."""
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, schema):
+        obj = schema(**obj)
+    return obj
+
+
+def main(argv: list[str] | None = None) -> None:
+    import torch
+
+    from dgacrl.config import register_configs
+
+    torch.set_num_threads(int(os.environ.get("DGACRL_THREADS", "1")))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = _commands()
+    name = "demo"
+    if argv and not argv[0].startswith("-") and "=" not in argv[0]:
+        name = argv.pop(0)
+    if name not in commands:
+        raise SystemExit(f"dgacrl: unknown command {name!r}; choose one of {', '.join(commands)}.")
+    cmd = commands[name]
+    register_configs()
+
+    def _run(cfg: DictConfig) -> None:
+        try:
+            cmd.run(to_typed(cfg, cmd.schema))
+        except ValueError as err:  # config errors: say what to change, no traceback
+            raise SystemExit(f"dgacrl {name}: {err}") from None
+
+    sys.argv = [f"dgacrl {name}", *argv]
+    hydra.main(config_path=conf_dir(), config_name=cmd.config_name, version_base="1.3")(_run)()
+
+
+if __name__ == "__main__":
+    main()

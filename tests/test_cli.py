@@ -1,0 +1,49 @@
+"""Entry points: the main job on tiny settings, config errors, the benchmark script."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from dgacrl.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_demo_main_job_writes_results_and_videos(tmp_path, capsys):
+    main(["demo", "episodes=2", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/hydra"])
+    out = capsys.readouterr().out
+    assert "[demo] expert on box/franka: success" in out and "box/hand" in out
+    res = json.loads((tmp_path / "demo.json").read_text())
+    for emb in ("franka", "hand"):
+        assert res["results"][emb]["episodes"] == 2
+        assert 0 <= res["results"][emb]["success_rate"] <= 1
+        assert os.path.getsize(res["results"][emb]["video"]) > 1000
+
+
+def test_invalid_config_says_what_to_change(tmp_path):
+    with pytest.raises(SystemExit, match="embodiments=\\['ur5'\\] invalid for task='box'"):
+        main(["demo", "embodiments=[ur5]", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    with pytest.raises(SystemExit, match="unknown command 'fly'"):
+        main(["fly"])
+
+
+def test_expert_success_table(tmp_path, capsys):
+    main(["expert-success", "embodiments=[hand]", "noise_levels=[0.0,1.0]", "episodes=2",
+          f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    out = capsys.readouterr().out
+    assert "noise 0.0" in out and "noise 1.0" in out
+    table = json.loads((tmp_path / "expert_success.json").read_text())["table"]
+    assert set(table["hand"]) == {"0.0", "1.0"} and table["hand"]["0.0"]["episodes"] == 2
+
+
+def test_bench_env_prints_ratio():
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "bench_env.py"), "--episodes", "1",
+                           "--pairs", "box:hand"], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("box:hand")][0]
+    ratio = float(line.split()[-1])
+    assert 0.05 < ratio < 1.5
