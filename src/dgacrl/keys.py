@@ -39,6 +39,22 @@ INFO_KEYS = (SUCCESS, SUBGOAL, INVALID, CLIPPED)
 OBSERVATION_KEYS = (TOKENS, TOKEN_MASK, POINTS, POINT_VISIBLE, WRIST)
 PIXEL_KEYS = (RGB, DEPTH)
 
+# --- On-disk episodes (docs/data_format.md): per-frame tracks, from which P_t windows are cut ---------
+TRACKS = "point_tracks"  # [T, Lp, 3] world positions of the tracked points at every frame
+TRACK_VISIBLE = "track_visible"  # [T, Lp] bool
+CAM_EXTRINSICS = "cam_extrinsics"  # [T, 4, 4] world-from-camera transform of the head camera
+
+# --- Training windows cut from episodes (data/windows.py): batch [B] -------------------------------
+HIST_TOKENS = "hist_tokens"  # z_{t-H'+1:t}: [B, H', Lz, D]
+HIST_TOKEN_MASK = "hist_token_mask"  # [B, H', Lz]
+HIST_WRIST = "hist_wrist"  # s_{t-H'+1:t}: [B, H', 20]
+ACTION_CHUNK = "action_chunk"  # a_{t:t+H-1}: [B, H, 20] (padded past the episode end by the last action)
+ACTION_MASK = "action_mask"  # [B, H] bool, False on padding
+FUTURE_TOKENS = "future_tokens"  # z_{t+H-1}: [B, Lz, D]
+FUTURE_POINTS = "future_points"  # P_{t+H-1}: [B, Lp, H', 3]
+LANG = "lang"  # language / instruction embedding [B, D_lang]
+INSTRUCTION_ID = "instruction_id"  # [B] int index into the instruction vocabulary
+
 # --- Episode / learning quantities -----------------------------------------------------------------
 EPISODE = "episode"  # int episode id (trajectory key for slice samplers)
 STEP = "step_count"  # int control step within the episode

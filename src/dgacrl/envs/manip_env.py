@@ -169,6 +169,19 @@ class ManipulationEnv(gym.Env):
         r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         return r.render().copy()
 
+    def camera_matrices(self, height: int, width: int, camera: str = HEAD_CAMERA) -> tuple[np.ndarray, np.ndarray]:
+        """Pinhole intrinsics ``K [3, 3]`` (pixels, for an image of ``height`` x ``width``) and the
+        world-from-camera extrinsics ``[4, 4]`` (OpenCV convention: x right, y down, z forward)."""
+        cam = self.model.camera(camera)
+        fovy = np.deg2rad(self.model.cam_fovy[cam.id])
+        f = 0.5 * height / np.tan(0.5 * fovy)
+        K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+        T = np.eye(4)
+        # MuJoCo cameras look along -z with y up; OpenCV looks along +z with y down.
+        T[:3, :3] = self.data.cam_xmat[cam.id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = self.data.cam_xpos[cam.id]
+        return K, T
+
     def _observation(self) -> dict:
         obs = self.observer.observe(self.model, self.data, self.embodiment)
         if self.obs_cfg.pixels:
