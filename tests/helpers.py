@@ -18,3 +18,36 @@ def make_hand_box():
     from dgacrl.envs import make_torchrl_env
 
     return make_torchrl_env("box", "hand")
+
+
+def record_box_episodes(root, n: int, embodiment: str = "hand", noise: float = 0.0, seed: int = 0,
+                        max_steps: int = 120, start_index: int = 0) -> list:
+    """Record ``n`` expert episodes of Box into ``root`` in the on-disk format (test data)."""
+    from dgacrl.data.episode import episode_from_steps, make_meta, save_episode
+    from dgacrl.envs import make_env
+    from dgacrl.experts import make_expert
+
+    env = make_env("box", embodiment, task_kwargs={"max_steps": max_steps})
+    expert = make_expert(env, noise=noise, seed=seed)
+    paths = []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        expert.reset()
+        frames, actions, rewards = [obs], [], []
+        done = False
+        while not done:
+            a = expert.act(obs)
+            obs, r, term, trunc, info = env.step(a)
+            actions.append(a)
+            rewards.append(0.0)
+            frames.append(obs)
+            done = term or trunc
+        actions.append(actions[-1])
+        rewards.append(r)
+        K, T = env.camera_matrices(120, 160)
+        td = episode_from_steps(frames, actions, rewards, T)
+        meta = make_meta(len(frames), bool(info["success"]), env.instruction, "box", embodiment,
+                         env.control_dt, K, source="test", seed=seed + i)
+        paths.append(save_episode(root, start_index + i, td, meta))
+    env.close()
+    return paths

@@ -1,0 +1,49 @@
+"""Lightning DataModule over a directory of episodes: split by episode, windows, batches."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader
+
+from dgacrl.data.episode import list_episodes, split_episodes
+from dgacrl.data.windows import EpisodeWindows, InstructionVocab, WindowConfig
+
+
+def _identity(batch):
+    return batch
+
+
+class EpisodeDataModule(L.LightningDataModule):
+    """Train/val ``EpisodeWindows`` from ``root`` (or explicit episode lists), split by episode.
+
+    Batches are TensorDicts ``[B]`` gathered in one call (``EpisodeWindows.__getitems__``).
+    """
+
+    def __init__(self, root: str | Path | None = None, window: WindowConfig = WindowConfig(), batch_size: int = 32,
+                 val_fraction: float = 0.1, seed: int = 0, train_episodes: list | None = None,
+                 val_episodes: list | None = None, vocab: InstructionVocab | None = None):
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size=}")
+        self.window, self.batch_size, self.seed = window, batch_size, seed
+        if train_episodes is None:
+            if root is None:
+                raise ValueError("Give a dataset directory (root) or explicit train_episodes.")
+            train_episodes, val_episodes = split_episodes(list_episodes(root), val_fraction, seed)
+        self.vocab = vocab if vocab is not None else InstructionVocab()
+        self.train_set = EpisodeWindows(train_episodes, window, self.vocab)
+        self.val_set = EpisodeWindows(val_episodes, window, self.vocab, frozen_vocab=False) if val_episodes \
+            else None
+
+    def train_dataloader(self) -> DataLoader:
+        g = torch.Generator().manual_seed(self.seed)
+        sampler = torch.utils.data.RandomSampler(self.train_set, replacement=True, num_samples=10**9, generator=g)
+        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=_identity)
+
+    def val_dataloader(self):
+        if self.val_set is None:
+            return []
+        return DataLoader(self.val_set, batch_size=max(self.batch_size, 64), shuffle=False, collate_fn=_identity)

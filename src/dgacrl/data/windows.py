@@ -1,0 +1,230 @@
+"""Training windows cut from episodes: the batch contract of every model (``dgacrl.keys``).
+
+For a frame t of an episode with frames 0..T (T = last frame) and history H', chunk H:
+
+- history ``z_{t-H'+1:t}``, ``s_{t-H'+1:t}`` and ``P_t`` (tracks of frames t-H'+1..t) — frames before
+  the start repeat frame 0 (the scene was static before recording, as in ``WorldStateObserver``);
+- the action chunk ``a_{t:t+H-1}`` — past the end padded with the last action, ``action_mask`` False;
+- the future state ``o_{t+H-1} = (z, P)`` at ``min(t+H-1, T)``;
+- the value target ``V_t = γ^{T-t} r_T`` (paper, sparse terminal reward on the last frame);
+- for the TD term: ``reward`` r_t, ``done`` (t = T) and ``next`` = the value inputs at t+1.
+
+All episodes are concatenated once into flat tensors; a batch is gathered with index arithmetic
+(``__getitems__``), so the DataLoader does no per-sample Python work.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch.utils.data import Dataset
+
+from dgacrl import keys
+from dgacrl.data.episode import load_episode, validate_tensordict
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """Window sizes (paper: H' = 15, H = 30) and the value discount."""
+
+    history: int = 15  # H'
+    chunk: int = 10  # H
+    gamma: float = 0.98
+    indicator: int = 2  # I for every sample (2 = null: human videos carry no improvement label)
+
+    def __post_init__(self) -> None:
+        if self.history < 1 or self.chunk < 1:
+            raise ValueError(f"Got history={self.history} and chunk={self.chunk}; both must be >= 1.")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}.")
+        if self.indicator not in (0, 1, 2):
+            raise ValueError(f"indicator must be 0, 1 or 2 (null), got {self.indicator}.")
+
+
+class InstructionVocab:
+    """Instruction strings ↔ integer ids (the order of first appearance; saved with checkpoints)."""
+
+    def __init__(self, instructions: list[str] | None = None):
+        self.instructions: list[str] = []
+        for s in instructions or []:
+            self.add(s)
+
+    def add(self, instruction: str) -> int:
+        if instruction not in self.instructions:
+            self.instructions.append(instruction)
+        return self.instructions.index(instruction)
+
+    def id(self, instruction: str) -> int:
+        try:
+            return self.instructions.index(instruction)
+        except ValueError:
+            raise KeyError(f"Instruction {instruction!r} is not in the vocabulary {self.instructions}; "
+                           "the model was not trained on it.") from None
+
+    def __len__(self) -> int:
+        return len(self.instructions)
+
+
+class EpisodeWindows(Dataset):
+    """Every frame of every episode as a training window (see module docstring).
+
+    ``episodes``: list of (TensorDict [T_i], meta) pairs or episode directories.
+    ``vocab``: instruction vocabulary (extended with unseen instructions unless ``frozen_vocab``).
+    """
+
+    def __init__(self, episodes: list, cfg: WindowConfig = WindowConfig(), vocab: InstructionVocab | None = None,
+                 frozen_vocab: bool = False):
+        if not episodes:
+            raise ValueError("EpisodeWindows needs at least one episode.")
+        self.cfg = cfg
+        self.vocab = vocab if vocab is not None else InstructionVocab()
+        loaded = [load_episode(e) if isinstance(e, (str, Path)) else e for e in episodes]
+        dims = None
+        tds, starts, lengths, instr, success = [], [], [], [], []
+        offset = 0
+        for i, (td, meta) in enumerate(loaded):
+            dims = validate_tensordict(td, meta, where=f"episode {i}", dims=dims and {
+                k: v for k, v in dims.items() if k != "T"})
+            ins = meta["instruction"]
+            instr.append(self.vocab.id(ins) if frozen_vocab else self.vocab.add(ins))
+            success.append(bool(meta["success"]))
+            T = td.batch_size[0]
+            tds.append(td.select(keys.TOKENS, keys.TOKEN_MASK, keys.TRACKS, keys.TRACK_VISIBLE, keys.WRIST,
+                                 keys.ACTION, keys.REWARD).to_tensordict())
+            starts.append(offset)
+            lengths.append(T)
+            offset += T
+        self.dims = dims
+        self.frames = torch.cat(tds, dim=0)
+        self.ep_start = torch.tensor(starts)
+        self.ep_len = torch.tensor(lengths)
+        self.ep_instruction = torch.tensor(instr)
+        self.ep_success = torch.tensor(success)
+        self.frame_episode = torch.repeat_interleave(torch.arange(len(lengths)), self.ep_len)
+        self.metas = [m for _, m in loaded]
+
+    def __len__(self) -> int:
+        return self.frames.batch_size[0]
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.ep_len)
+
+    def __getitem__(self, index: int) -> TensorDict:
+        return self.__getitems__([index])[0]
+
+    def __getitems__(self, indices) -> TensorDict:
+        """Gather a batch of windows ``[B]`` for global frame indices."""
+        g = torch.as_tensor(indices, dtype=torch.long)
+        H, Hp, gamma = self.cfg.chunk, self.cfg.history, self.cfg.gamma
+        ep = self.frame_episode[g]
+        s, T = self.ep_start[ep], self.ep_len[ep]
+        last = s + T - 1  # global index of the last frame
+        f = self.frames
+
+        hist = (g[:, None] - Hp + 1 + torch.arange(Hp)).clamp(min=s[:, None])  # [B, H']
+        chunk_raw = g[:, None] + torch.arange(H)
+        chunk = torch.minimum(chunk_raw, last[:, None])  # [B, H]
+        fut = torch.minimum(g + H - 1, last)
+        fut_hist = (fut[:, None] - Hp + 1 + torch.arange(Hp)).clamp(min=s[:, None])
+        nxt = torch.minimum(g + 1, last)
+        nxt_hist = (nxt[:, None] - Hp + 1 + torch.arange(Hp)).clamp(min=s[:, None])
+
+        def points(idx):  # [B, H'] frame indices -> P [B, Lp, H', 3], visible [B, Lp, H']
+            return f[keys.TRACKS][idx].transpose(1, 2), f[keys.TRACK_VISIBLE][idx].transpose(1, 2)
+
+        P, P_vis = points(hist)
+        P_fut, _ = points(fut_hist)
+        P_next, P_next_vis = points(nxt_hist)
+        t_local = g - s
+        r_T = f[keys.REWARD][last]
+        B = len(g)
+        td = TensorDict({
+            keys.HIST_TOKENS: f[keys.TOKENS][hist],
+            keys.HIST_TOKEN_MASK: f[keys.TOKEN_MASK][hist],
+            keys.HIST_WRIST: f[keys.WRIST][hist],
+            keys.TOKENS: f[keys.TOKENS][g],
+            keys.TOKEN_MASK: f[keys.TOKEN_MASK][g],
+            keys.POINTS: P,
+            keys.POINT_VISIBLE: P_vis,
+            keys.WRIST: f[keys.WRIST][g],
+            keys.ACTION_CHUNK: f[keys.ACTION][chunk],
+            keys.ACTION_MASK: chunk_raw <= last[:, None],
+            keys.FUTURE_TOKENS: f[keys.TOKENS][fut],
+            keys.FUTURE_POINTS: P_fut,
+            keys.INSTRUCTION_ID: self.ep_instruction[ep],
+            keys.INDICATOR: torch.full((B,), self.cfg.indicator, dtype=torch.long),
+            keys.VALUE_TARGET: gamma ** (T - 1 - t_local).float() * r_T,
+            keys.REWARD: f[keys.REWARD][g],
+            keys.DONE: g == last,
+            keys.EPISODE: ep,
+            keys.STEP: t_local,
+            keys.NEXT: TensorDict({
+                keys.TOKENS: f[keys.TOKENS][nxt],
+                keys.TOKEN_MASK: f[keys.TOKEN_MASK][nxt],
+                keys.POINTS: P_next,
+                keys.POINT_VISIBLE: P_next_vis,
+                keys.WRIST: f[keys.WRIST][nxt],
+                keys.INSTRUCTION_ID: self.ep_instruction[ep],
+            }, batch_size=[B]),
+        }, batch_size=[B])
+        return td
+
+    def episode_indices(self, episode: int) -> torch.Tensor:
+        """Global frame indices of one episode."""
+        s = int(self.ep_start[episode])
+        return torch.arange(s, s + int(self.ep_len[episode]))
+
+    def action_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-dimension mean and std of the actions ``[20]`` (for normalizers)."""
+        a = self.frames[keys.ACTION]
+        return a.mean(0), a.std(0)
+
+
+class LiveHistory:
+    """The model inputs of the current frame from a live observation stream (the deployment twin of
+    ``EpisodeWindows``): keeps the last H' observations; ``context()`` returns a TensorDict ``[1]`` with
+    the history, current-state and conditioning keys (no targets)."""
+
+    def __init__(self, cfg: WindowConfig, instruction_id: int, indicator: int | None = None):
+        self.cfg, self.instruction_id = cfg, instruction_id
+        self.indicator = cfg.indicator if indicator is None else indicator
+        self.frames: list[dict] = []
+
+    def reset(self) -> None:
+        self.frames = []
+
+    def push(self, obs: dict) -> None:
+        if not self.frames:  # static past before the first frame, as in training windows
+            self.frames = [obs] * self.cfg.history
+        self.frames = (self.frames + [obs])[-self.cfg.history:]
+
+    def context(self) -> TensorDict:
+        if not self.frames:
+            raise RuntimeError("LiveHistory.context() before any observation was pushed.")
+        cur = self.frames[-1]
+
+        def stack(key, dtype):
+            return torch.as_tensor(np.stack([f[key] for f in self.frames]), dtype=dtype)[None]
+
+        P = torch.as_tensor(cur[keys.POINTS], dtype=torch.float32)
+        Hp = self.cfg.history
+        if P.shape[1] != Hp:
+            raise ValueError(f"The env's point history H'={P.shape[1]} differs from the model's H'={Hp}; "
+                             "build the env with obs={'history': H'} matching the model.")
+        return TensorDict({
+            keys.HIST_TOKENS: stack(keys.TOKENS, torch.float32),
+            keys.HIST_TOKEN_MASK: stack(keys.TOKEN_MASK, torch.bool),
+            keys.HIST_WRIST: stack(keys.WRIST, torch.float32),
+            keys.TOKENS: torch.as_tensor(cur[keys.TOKENS], dtype=torch.float32)[None],
+            keys.TOKEN_MASK: torch.as_tensor(cur[keys.TOKEN_MASK], dtype=torch.bool)[None],
+            keys.POINTS: P[None],
+            keys.POINT_VISIBLE: torch.as_tensor(cur[keys.POINT_VISIBLE], dtype=torch.bool)[None],
+            keys.WRIST: torch.as_tensor(cur[keys.WRIST], dtype=torch.float32)[None],
+            keys.INSTRUCTION_ID: torch.tensor([self.instruction_id]),
+            keys.INDICATOR: torch.tensor([self.indicator]),
+        }, batch_size=[1])

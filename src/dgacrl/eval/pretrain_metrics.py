@@ -1,0 +1,99 @@
+"""Held-out figures of the pretrained models (written to ``metrics.json`` by ``dgacrl pretrain``).
+
+- dynamics: mean error (m) of the predicted point positions at t+H-1 given the true action chunk, vs. two
+  baselines in the same run — "nothing moves" (copy the last frame) and "constant velocity" (each point
+  continues its last observed velocity).
+- value: ROC-AUC of V separating late states of successful vs. failed episodes, and the Spearman
+  correlation of V with (normalized) time along successful episodes.
+- policy: closed-loop success on a task vs. the mean-action policy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.stats import rankdata, spearmanr
+
+from dgacrl import keys
+from dgacrl.data.windows import EpisodeWindows, WindowConfig
+
+
+def roc_auc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """ROC-AUC = P(score of a positive > score of a negative) (ties count one half), via ranks."""
+    if len(scores_pos) == 0 or len(scores_neg) == 0:
+        return float("nan")
+    ranks = rankdata(np.concatenate([scores_pos, scores_neg]))
+    n_pos, n_neg = len(scores_pos), len(scores_neg)
+    return float((ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+@torch.no_grad()
+def dynamics_metrics(dynamics, ds: EpisodeWindows, max_windows: int = 512, seed: int = 0,
+                     moving_threshold: float = 0.01, batch_size: int = 128) -> dict:
+    """Endpoint errors of f vs. copy-last and constant-velocity baselines on windows of ``ds``."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(ds), generator=g)[:max_windows]
+    model_err, copy_err, cv_err, moved = [], [], [], []
+    for chunk in idx.split(batch_size):
+        b = ds.__getitems__(chunk)
+        _, P_hat = dynamics.predict(b, b[keys.ACTION_CHUNK][:, None])
+        P_true = b[keys.FUTURE_POINTS][..., -1, :]  # [B, Lp, 3] positions at t+H-1
+        last, prev = b[keys.POINTS][..., -1, :], b[keys.POINTS][..., -2, :] if b[keys.POINTS].shape[-2] > 1 \
+            else b[keys.POINTS][..., -1, :]
+        # frames between t and the future frame (t+H-1, clamped at the episode end)
+        horizon = (torch.minimum(b[keys.STEP] + ds.cfg.chunk - 1, ds.ep_len[b[keys.EPISODE]] - 1)
+                   - b[keys.STEP]).float()[:, None, None]
+        model_err.append((P_hat[:, 0, ..., -1, :] - P_true).norm(dim=-1).mean(-1))
+        copy_err.append((last - P_true).norm(dim=-1).mean(-1))
+        cv_err.append((last + horizon * (last - prev) - P_true).norm(dim=-1).mean(-1))
+        moved.append((P_true - last).norm(dim=-1).max(-1).values > moving_threshold)
+    m, c, v, mv = (torch.cat(x) for x in (model_err, copy_err, cv_err, moved))
+
+    def summary(mask):
+        if mask.sum() == 0:
+            return {"model_error": float("nan"), "copy_last_error": float("nan"),
+                    "constant_velocity_error": float("nan"), "windows": 0}
+        me, ce, ve = float(m[mask].mean()), float(c[mask].mean()), float(v[mask].mean())
+        best = min(ce, ve)
+        return {"model_error": me, "copy_last_error": ce, "constant_velocity_error": ve,
+                "improvement_over_best_baseline": 1.0 - me / best if best > 0 else float("nan"),
+                "windows": int(mask.sum())}
+
+    out = summary(torch.ones_like(mv))
+    out["moving"] = summary(mv)
+    return out
+
+
+@torch.no_grad()
+def value_metrics(value, ds: EpisodeWindows, late_fraction: float = 0.2, batch_size: int = 256) -> dict:
+    """AUC of V on late states (last ``late_fraction`` of each episode), success vs. failure, and the
+    Spearman correlation of V with t/T over the frames of successful episodes."""
+    V = torch.cat([value(ds.__getitems__(i)) for i in torch.arange(len(ds)).split(batch_size)]).cpu().numpy()
+    ep = ds.frame_episode.numpy()
+    t = (torch.arange(len(ds)) - ds.ep_start[ds.frame_episode]).numpy()
+    T = ds.ep_len[ds.frame_episode].numpy()
+    late = t >= (1 - late_fraction) * (T - 1)
+    succ = ds.ep_success.numpy()[ep]
+    auc = roc_auc(V[late & succ], V[late & ~succ])
+    rho = spearmanr(V[succ], (t / np.maximum(T - 1, 1))[succ]).statistic if succ.any() else float("nan")
+    return {"auc": auc, "spearman": float(rho), "late_states_success": int((late & succ).sum()),
+            "late_states_failure": int((late & ~succ).sum())}
+
+
+def policy_metrics(policy, window: WindowConfig, instruction_id: int, mean_action: np.ndarray,
+                   task: str = "box", embodiment: str = "hand", episodes: int = 50, seed: int = 10_000,
+                   progress=None) -> dict:
+    """Closed-loop success of ``policy`` and of the mean-action policy on ``task``/``embodiment``."""
+    from dgacrl.envs import make_env
+    from dgacrl.eval.policy_actor import ConstantActor, PolicyActor
+    from dgacrl.eval.rollout import evaluate
+
+    env = make_env(task, embodiment, obs={"history": window.history})
+    actor = PolicyActor(policy, window, instruction_id, seed=seed)
+    stats = evaluate(env, actor.act, episodes, seed, reset=actor.reset, progress=progress)
+    mean = ConstantActor(mean_action)
+    mstats = evaluate(env, mean.act, episodes, seed, reset=mean.reset)
+    env.close()
+    return {"success_rate": stats.success_rate, "ci95": list(stats.ci95),
+            "mean_action_success_rate": mstats.success_rate, "episodes": episodes, "task": task,
+            "embodiment": embodiment, "first_seed": seed}
