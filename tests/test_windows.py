@@ -5,7 +5,8 @@ import torch
 
 from dgacrl import keys
 from dgacrl.data.episode import load_episode
-from dgacrl.data.windows import EpisodeWindows, InstructionVocab, WindowConfig
+from dgacrl.data.windows import EpisodeWindows, WindowConfig
+from dgacrl.models.language import InstructionVocab
 from tests.helpers import record_box_episodes
 
 
@@ -65,7 +66,7 @@ def test_vocab_and_config_errors(corpus):
     from dgacrl.data.episode import list_episodes
 
     vocab = InstructionVocab(["open the drawer"])
-    with pytest.raises(KeyError, match="not in the vocabulary"):
-        EpisodeWindows(list_episodes(corpus), vocab=vocab, frozen_vocab=True)
+    with pytest.raises(KeyError, match="unknown instruction"):
+        EpisodeWindows(list_episodes(corpus), vocab=vocab)
     with pytest.raises(ValueError, match="history=0"):
         WindowConfig(history=0)

@@ -3,6 +3,9 @@
 Commands (each a Hydra config in ``conf/``):
   demo             (default) scripted expert on Box for each embodiment: success rates + rollout videos
   expert-success   expert success table over embodiments × noise levels
+  record-human     record the human-video corpus (floating hand) in the on-disk episode format
+  pretrain         joint pretraining of policy, dynamics and value on a corpus; metrics.json
+  record-human     record the simulated human-video corpus (``out=DIR episodes=N``)
 """
 
 from __future__ import annotations
@@ -24,12 +27,16 @@ class Command:
 
 
 def _commands() -> dict[str, Command]:
-    from dgacrl.config import DemoConfig, ExpertSuccessConfig
+    from dgacrl.config import DemoConfig, ExpertSuccessConfig, PretrainConfig, RecordHumanConfig
     from dgacrl.eval.expert_jobs import run_demo, run_expert_success
+    from dgacrl.experts.human_recorder import run_record_human
+    from dgacrl.train.pretrain import run_pretrain
 
     return {
         "demo": Command("demo", run_demo, DemoConfig),
         "expert-success": Command("expert_success", run_expert_success, ExpertSuccessConfig),
+        "record-human": Command("record_human", run_record_human, RecordHumanConfig),
+        "pretrain": Command("pretrain", run_pretrain, PretrainConfig),
     }
 
 

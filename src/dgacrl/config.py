@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
@@ -59,7 +60,169 @@ class ExpertSuccessConfig:
         return self
 
 
+@dataclass
+class TrainerSchema:
+    max_steps: int = 1500
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    val_every: int = 500
+    checkpoint_every: int = 250
+    log_every: int = 25
+    threads: int = 2
+
+    def validate(self) -> None:
+        for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"trainer.{name} must be >= 1, got {getattr(self, name)}.")
+        if self.lr <= 0:
+            raise ValueError(f"trainer.lr must be > 0, got {self.lr}.")
+
+
+@dataclass
+class PretrainMetricsSchema:
+    dynamics_windows: int = 512
+    policy_episodes: int = 50
+    policy_task: str = "box"
+    policy_embodiment: str = "hand"
+    first_eval_seed: int = 100_000
+
+
+@dataclass
+class PretrainConfig:
+    """Joint human-video pretraining of π, f, V."""
+
+    data: str = "???"
+    out: str = "???"
+    seed: int = 0
+    val_fraction: float = 0.1
+    indicator: int = 2  # I of every human-video sample (2 = null)
+    trainer: TrainerSchema = field(default_factory=TrainerSchema)
+    metrics: PretrainMetricsSchema = field(default_factory=PretrainMetricsSchema)
+    model: Any = None  # a preset from conf/model/ (validated by dgacrl.models.config)
+
+    def validate(self) -> "PretrainConfig":
+        import os
+
+        if not os.path.isdir(self.data):
+            raise ValueError(f"data={self.data!r} is not a directory; record one with "
+                             "`dgacrl record-human out=DIR episodes=N`.")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        self.trainer.validate()
+        if self.metrics.policy_episodes < 0 or self.metrics.dynamics_windows < 1:
+            raise ValueError("metrics.policy_episodes must be >= 0 and metrics.dynamics_windows >= 1.")
+        return self
+
+
+def _check_range(name: str, value: list[float], low: float = 0.0) -> None:
+    if len(value) != 2 or not low <= value[0] <= value[1]:
+        raise ValueError(f"{name} must be [lo, hi] with {low} <= lo <= hi, got {name}={list(value)}.")
+
+
+@dataclass
+class HumanVariabilityConfig:
+    """Per-episode variability of the simulated human (``experts/human_recorder.py``).
+
+    Expert noise: with probability ``1 - tail_prob`` noise ~ U(0, ``noise_max``) (a careful human),
+    else noise ~ U(``tail_noise``) (a sloppy one); failures come only from this noise and the other
+    variations, never from scripted mistakes.
+    """
+
+    noise_max: float = 0.3
+    tail_prob: float = 0.25
+    tail_noise: list[float] = field(default_factory=lambda: [0.6, 1.5])
+    speed: list[float] = field(default_factory=lambda: [0.7, 1.3])  # × every phase's max_step
+    approach_yaw: float = 0.4  # rad, approach yaw offset ~ U(-a, a) (corrected during the descent)
+    approach_height: list[float] = field(default_factory=lambda: [-0.03, 0.05])  # m, hover offset
+    extra_hold: int = 4  # steps, each holding phase (close, release) lasts U{0..extra_hold} longer
+
+    def validate(self) -> "HumanVariabilityConfig":
+        if self.noise_max < 0:
+            raise ValueError(f"variability.noise_max must be >= 0, got {self.noise_max}.")
+        if not 0.0 <= self.tail_prob <= 1.0:
+            raise ValueError(f"variability.tail_prob must be in [0, 1], got {self.tail_prob}.")
+        _check_range("variability.tail_noise", self.tail_noise)
+        _check_range("variability.speed", self.speed)
+        if self.speed[0] <= 0:
+            raise ValueError(f"variability.speed must be > 0, got {list(self.speed)}.")
+        if len(self.approach_height) != 2 or self.approach_height[0] > self.approach_height[1]:
+            raise ValueError(f"variability.approach_height must be [lo, hi], got {list(self.approach_height)}.")
+        if self.approach_yaw < 0 or self.extra_hold < 0:
+            raise ValueError(f"variability.approach_yaw and extra_hold must be >= 0, got "
+                             f"{self.approach_yaw} and {self.extra_hold}.")
+        return self
+
+
+@dataclass
+class RecordHumanConfig:
+    """Record the simulated human-video corpus: the hand over a mixture of Box and atomic interactions."""
+
+    out: str = ""
+    episodes: int = 100
+    seed: int = 0
+    #: "TASK[:WEIGHT]" entries (weight 1 if omitted, normalized); instruction parameters (direction,
+    #: region) are sampled uniformly. A list, so that ``mixture=[lift,push:2]`` replaces the default.
+    mixture: list[str] = field(default_factory=lambda: ["box:0.3", "push:0.2", "lift:0.15", "move:0.2",
+                                                        "push_box:0.15"])
+    rgb: bool = False
+    image_size: list[int] = field(default_factory=lambda: [96, 96])  # (h, w) of rgb and the intrinsics
+    point_noise: float = 0.0  # m, simulated tracker noise
+    point_dropout: float = 0.0  # per point and frame
+    max_retries: int = 10  # invalid (unstable) attempts per episode index before giving up
+    variability: HumanVariabilityConfig = field(default_factory=HumanVariabilityConfig)
+
+    def validate(self) -> "RecordHumanConfig":
+        from dgacrl.envs.registry import TASKS
+        from dgacrl.experts import EXPERTS
+
+        if not self.out:
+            raise ValueError("out is required: dgacrl record-human out=DIR episodes=N.")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got episodes={self.episodes}.")
+        known = sorted(t for t in EXPERTS if t in TASKS and "hand" in TASKS[t][1])
+        weights = self.mixture_weights()
+        unknown = sorted(t for t in weights if t not in known)
+        if unknown:
+            raise ValueError(f"mixture has unknown task(s) {unknown}; choose from {known}.")
+        if len(self.image_size) != 2 or min(self.image_size) < 8:
+            raise ValueError(f"image_size must be [h, w] with h, w >= 8, got {list(self.image_size)}.")
+        if self.point_noise < 0 or not 0.0 <= self.point_dropout < 1.0:
+            raise ValueError(f"Need point_noise >= 0 and point_dropout in [0, 1), got {self.point_noise=} "
+                             f"and {self.point_dropout=}.")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}.")
+        self.variability.validate()
+        return self
+
+    def mixture_weights(self) -> dict[str, float]:
+        """``mixture`` parsed into {task: weight}; raises ValueError naming a malformed entry."""
+        return parse_mixture(self.mixture)
+
+
+def parse_mixture(entries: list[str]) -> dict[str, float]:
+    """``["box:0.3", "lift"]`` -> ``{"box": 0.3, "lift": 1.0}`` (weights >= 0, positive sum, no repeats)."""
+    weights: dict[str, float] = {}
+    for entry in entries:
+        name, _, weight = str(entry).partition(":")
+        try:
+            w = float(weight) if weight else 1.0
+        except ValueError:
+            raise ValueError(f"mixture entry {entry!r} must be TASK or TASK:WEIGHT (e.g. 'push:0.2').") from None
+        if name in weights:
+            raise ValueError(f"mixture lists {name!r} twice; give each task once.")
+        if w < 0:
+            raise ValueError(f"mixture weight of {name!r} must be >= 0, got {w}.")
+        weights[name] = w
+    if not weights or sum(weights.values()) <= 0:
+        raise ValueError(f"mixture needs at least one task with a positive weight, got {list(entries)}.")
+    return weights
+
+
 def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="demo_schema", node=DemoConfig)
     cs.store(name="expert_success_schema", node=ExpertSuccessConfig)
+    cs.store(name="record_human_schema", node=RecordHumanConfig)
+    cs.store(name="pretrain_schema", node=PretrainConfig)

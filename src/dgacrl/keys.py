@@ -61,3 +61,7 @@ STEP = "step_count"  # int control step within the episode
 VALUE = "value"  # V_t
 VALUE_TARGET = "value_target"  # gamma^(T-t) r_T
 ADVANTAGE = "advantage"  # A_hat (Eq. advantage)
+
+# --- Model internals (models/policy.py): the encoded policy context h_t, exchanged with DGAC ----------
+CONTEXT = "context"  # [B, Lc, W] conditioning tokens of the policy encoder (h_t of Eq. comp_fm, encoded)
+CONTEXT_MASK = "context_mask"  # [B, Lc] bool, True where a conditioning token is real

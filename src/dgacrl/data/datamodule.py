@@ -8,8 +8,9 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader
 
-from dgacrl.data.episode import list_episodes, split_episodes
-from dgacrl.data.windows import EpisodeWindows, InstructionVocab, WindowConfig
+from dgacrl.data.episode import list_episodes, load_episode, split_episodes
+from dgacrl.data.windows import EpisodeWindows, WindowConfig
+from dgacrl.models.language import InstructionVocab
 
 
 def _identity(batch):
@@ -33,10 +34,12 @@ class EpisodeDataModule(L.LightningDataModule):
             if root is None:
                 raise ValueError("Give a dataset directory (root) or explicit train_episodes.")
             train_episodes, val_episodes = split_episodes(list_episodes(root), val_fraction, seed)
-        self.vocab = vocab if vocab is not None else InstructionVocab()
+        train_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in train_episodes]
+        val_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in (val_episodes or [])]
+        self.vocab = vocab if vocab is not None else InstructionVocab(
+            dict.fromkeys(m["instruction"] for _, m in train_episodes + val_episodes))
         self.train_set = EpisodeWindows(train_episodes, window, self.vocab)
-        self.val_set = EpisodeWindows(val_episodes, window, self.vocab, frozen_vocab=False) if val_episodes \
-            else None
+        self.val_set = EpisodeWindows(val_episodes, window, self.vocab) if val_episodes else None
 
     def train_dataloader(self) -> DataLoader:
         g = torch.Generator().manual_seed(self.seed)

@@ -107,6 +107,7 @@ def load_episode(path: str | os.PathLike, validate: bool = True) -> tuple[Tensor
         raise EpisodeFormatError(f"{path}: {META_FILE} is not valid JSON ({err}).") from None
     if not data_path.is_dir():
         raise EpisodeFormatError(f"{path}: missing the data/ directory of memory-mapped tensors.")
+    check_memmap_files(data_path, where=str(path))
     try:
         td = TensorDict.load_memmap(str(data_path))
     except Exception as err:  # truncated/corrupt memmap files raise various errors
@@ -114,6 +115,31 @@ def load_episode(path: str | os.PathLike, validate: bool = True) -> tuple[Tensor
     if validate:
         validate_tensordict(td, meta, where=str(path))
     return td, meta
+
+
+def check_memmap_files(data_path: str | os.PathLike, where: str = "episode") -> None:
+    """Check every field's ``data/<field>.memmap`` against the shape and dtype in ``data/meta.json``.
+    Runs before ``TensorDict.load_memmap``, which would silently zero-pad a truncated file (and grow it
+    on disk)."""
+    data_path = Path(data_path)
+    try:
+        entries = json.loads((data_path / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise EpisodeFormatError(f"{where}: cannot read data/meta.json ({type(err).__name__}: {err}).") from None
+    for name, entry in entries.items():
+        if not (isinstance(entry, dict) and "shape" in entry and "dtype" in entry):
+            continue  # the TensorDict's own entries (batch shape, class, ...)
+        dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
+        if not isinstance(dtype, torch.dtype):
+            raise EpisodeFormatError(f"{where}: field {name!r} has an unknown dtype {entry['dtype']!r}.")
+        file = data_path / f"{name}.memmap"
+        expected = int(np.prod(entry["shape"])) * torch.empty((), dtype=dtype).element_size()
+        if not file.is_file():
+            raise EpisodeFormatError(f"{where}: field {name!r} has no data file data/{file.name}.")
+        size = file.stat().st_size
+        if size != expected:
+            raise EpisodeFormatError(f"{where}: field {name!r}: data/{file.name} has {size} bytes, expected "
+                                     f"{expected} for shape {tuple(entry['shape'])} {dtype} (truncated?).")
 
 
 def validate_tensordict(td: TensorDict, meta: dict, where: str = "episode",

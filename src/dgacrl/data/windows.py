@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 
 from dgacrl import keys
 from dgacrl.data.episode import load_episode, validate_tensordict
+from dgacrl.models.language import InstructionVocab
 
 
 @dataclass(frozen=True)
@@ -45,52 +46,28 @@ class WindowConfig:
             raise ValueError(f"indicator must be 0, 1 or 2 (null), got {self.indicator}.")
 
 
-class InstructionVocab:
-    """Instruction strings ↔ integer ids (the order of first appearance; saved with checkpoints)."""
-
-    def __init__(self, instructions: list[str] | None = None):
-        self.instructions: list[str] = []
-        for s in instructions or []:
-            self.add(s)
-
-    def add(self, instruction: str) -> int:
-        if instruction not in self.instructions:
-            self.instructions.append(instruction)
-        return self.instructions.index(instruction)
-
-    def id(self, instruction: str) -> int:
-        try:
-            return self.instructions.index(instruction)
-        except ValueError:
-            raise KeyError(f"Instruction {instruction!r} is not in the vocabulary {self.instructions}; "
-                           "the model was not trained on it.") from None
-
-    def __len__(self) -> int:
-        return len(self.instructions)
-
-
 class EpisodeWindows(Dataset):
     """Every frame of every episode as a training window (see module docstring).
 
     ``episodes``: list of (TensorDict [T_i], meta) pairs or episode directories.
-    ``vocab``: instruction vocabulary (extended with unseen instructions unless ``frozen_vocab``).
+    ``vocab``: instruction vocabulary (default: the episodes' instructions in order of appearance); an
+    episode whose instruction is not in it raises ``KeyError``.
     """
 
-    def __init__(self, episodes: list, cfg: WindowConfig = WindowConfig(), vocab: InstructionVocab | None = None,
-                 frozen_vocab: bool = False):
+    def __init__(self, episodes: list, cfg: WindowConfig = WindowConfig(), vocab: InstructionVocab | None = None):
         if not episodes:
             raise ValueError("EpisodeWindows needs at least one episode.")
         self.cfg = cfg
-        self.vocab = vocab if vocab is not None else InstructionVocab()
         loaded = [load_episode(e) if isinstance(e, (str, Path)) else e for e in episodes]
+        self.vocab = vocab if vocab is not None else InstructionVocab(
+            dict.fromkeys(m["instruction"] for _, m in loaded))
         dims = None
         tds, starts, lengths, instr, success = [], [], [], [], []
         offset = 0
         for i, (td, meta) in enumerate(loaded):
             dims = validate_tensordict(td, meta, where=f"episode {i}", dims=dims and {
                 k: v for k, v in dims.items() if k != "T"})
-            ins = meta["instruction"]
-            instr.append(self.vocab.id(ins) if frozen_vocab else self.vocab.add(ins))
+            instr.append(self.vocab.id(meta["instruction"]))
             success.append(bool(meta["success"]))
             T = td.batch_size[0]
             tds.append(td.select(keys.TOKENS, keys.TOKEN_MASK, keys.TRACKS, keys.TRACK_VISIBLE, keys.WRIST,

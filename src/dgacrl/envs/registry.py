@@ -13,10 +13,15 @@ from dgacrl.envs.manip_env import ManipulationEnv
 from dgacrl.envs.observation import ObservationConfig
 from dgacrl.envs.tasks.base import Task
 from dgacrl.envs.tasks.box import BoxConfig, BoxTask
+from dgacrl.envs.tasks.interactions import INTERACTIONS
 
 #: task name -> (factory(**task_kwargs) -> Task, embodiments it runs on)
 TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
     "box": (lambda **kw: BoxTask(BoxConfig(**kw)), ("franka", "hand")),
+    # atomic interactions in the Box scene (human-video corpus, instruction proposer); parameters such
+    # as direction="left" / region="center" come through task_kwargs
+    **{name: ((lambda task_cls, cfg_cls: lambda **kw: task_cls(cfg_cls(**kw)))(task_cls, cfg_cls),
+              ("franka", "hand")) for name, (task_cls, cfg_cls) in INTERACTIONS.items()},
 }
 EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
     "franka": Franka,
@@ -26,8 +31,8 @@ _ROBOT_NAMES = {"franka": "Franka", "hand": "Hand", "stretch": "Stretch"}
 
 
 def env_id(task: str, embodiment: str) -> str:
-    """Gymnasium ID of a (task, embodiment) pair, e.g. ``dgacrl/FrankaBox-v0``."""
-    return f"dgacrl/{_ROBOT_NAMES[embodiment]}{task.capitalize()}-v0"
+    """Gymnasium ID of a (task, embodiment) pair, e.g. ``dgacrl/FrankaBox-v0``, ``dgacrl/HandPushBox-v0``."""
+    return f"dgacrl/{_ROBOT_NAMES[embodiment]}{''.join(w.capitalize() for w in task.split('_'))}-v0"
 
 
 def make_env(task: str = "box", embodiment: str = "franka", seed: int | None = None,

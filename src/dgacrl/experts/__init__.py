@@ -1,11 +1,14 @@
-"""Scripted demonstrators (teleoperation surrogates) and, later, the human-video recorder."""
+"""Scripted demonstrators (teleoperation surrogates) and the human-video corpus recorder."""
 
 from __future__ import annotations
 
 from dgacrl.experts.box import BoxExpert
+from dgacrl.experts.interactions import LiftExpert, MoveExpert, PushBoxExpert, PushExpert
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
-EXPERTS = {"box": BoxExpert}
+#: task name -> expert class ``(noise, seed, cfg)``; the task's config carries the instruction parameters
+EXPERTS = {"box": BoxExpert, "push": PushExpert, "lift": LiftExpert, "move": MoveExpert,
+           "push_box": PushBoxExpert}
 
 
 def make_expert(env, noise: float = 0.0, seed: int | None = None) -> WaypointExpert:

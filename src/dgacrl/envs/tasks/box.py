@@ -73,16 +73,38 @@ class BoxTask(Task):
         self._obj_id = model.body(OBJECT).id
         self._box_id = model.body(CONTAINER).id
         self._obj_dadr = model.jnt_dofadr[model.body_jntadr[self._obj_id]]
+        self._box_dadr = model.jnt_dofadr[model.body_jntadr[self._box_id]]
+
+    def layout_ok(self, p_obj: np.ndarray, p_box: np.ndarray) -> bool:
+        """Whether a sampled layout (object and box centres, xy ``[2]``) is acceptable; subclasses
+        (the atomic interactions) add their own free-space constraints."""
+        return bool(np.linalg.norm(p_obj - p_box) >= self.cfg.min_separation)
 
     def reset(self, model, data, rng) -> None:
         c = self.cfg
-        while True:
+        for _ in range(10_000):
             p_obj = rng.uniform([c.x_range[0], c.y_range[0]], [c.x_range[1], c.y_range[1]])
             p_box = rng.uniform([c.x_range[0], c.y_range[0]], [c.x_range[1], c.y_range[1]])
-            if np.linalg.norm(p_obj - p_box) >= c.min_separation:
+            if self.layout_ok(p_obj, p_box):
                 break
+        else:
+            raise RuntimeError(f"{type(self).__name__}: no acceptable layout in 10000 samples; {c} is infeasible.")
+        #: initial xy positions of the object and the box (``[2]`` each), for displacement criteria
+        self.object_start, self.box_start = p_obj, p_box
         set_free_pose(model, data, OBJECT, [*p_obj, c.object_half + 1e-4], rng.uniform(-c.object_yaw, c.object_yaw))
         set_free_pose(model, data, CONTAINER, [*p_box, 1e-4], rng.uniform(-c.box_yaw, c.box_yaw))
+
+    def held(self, model, data, embodiment: Embodiment) -> bool:
+        """The object is grasped: hand closed, object at the grasp point and touched by the hand."""
+        grasp_pos, _ = embodiment.wrist_pose(data)
+        return bool(embodiment.closure(model, data) > 0.15
+                    and np.linalg.norm(data.xpos[self._obj_id] - grasp_pos) < 0.05
+                    and in_contact(model, data, self._obj_id, embodiment.contact_geom_ids))
+
+    def speed(self, data, body: str = OBJECT) -> float:
+        """Linear speed (m/s) of the object or the box."""
+        dadr = self._obj_dadr if body == OBJECT else self._box_dadr
+        return float(np.linalg.norm(data.qvel[dadr:dadr + 3]))
 
     def _object_in_box_frame(self, data) -> np.ndarray:
         rel = data.xpos[self._obj_id] - data.xpos[self._box_id]
@@ -93,13 +115,9 @@ class BoxTask(Task):
         local = self._object_in_box_frame(data)
         over_box = bool(np.all(np.abs(local[:2]) < c.box_inner_half))
         inside = over_box and local[2] < c.box_height
-        grasp_pos, _ = embodiment.wrist_pose(data)
-        held = (embodiment.closure(model, data) > 0.15
-                and np.linalg.norm(data.xpos[self._obj_id] - grasp_pos) < 0.05
-                and in_contact(model, data, self._obj_id, embodiment.contact_geom_ids))
+        held = self.held(model, data, embodiment)
         lifted = data.xpos[self._obj_id][2] > c.object_half + 0.02
-        speed = float(np.linalg.norm(data.qvel[self._obj_dadr:self._obj_dadr + 3]))
-        success = inside and speed < c.rest_speed and not in_contact(
+        success = inside and self.speed(data) < c.rest_speed and not in_contact(
             model, data, self._obj_id, embodiment.contact_geom_ids)
         if success:
             return TaskStatus(True, len(self.subgoals))

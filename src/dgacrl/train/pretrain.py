@@ -1,0 +1,119 @@
+"""``dgacrl pretrain data=DIR out=DIR``: joint human-video pretraining of π, f, V, then held-out metrics.
+
+Writes ``out/models.pt`` (the bundle later stages start from), ``out/checkpoints/last.ckpt`` (Lightning;
+an interrupted run resumes from it), CSV + TensorBoard logs under ``out/logs`` and ``out/metrics.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+from dgacrl.config import PretrainConfig
+from dgacrl.data.datamodule import EpisodeDataModule
+from dgacrl.train.bundle import save_bundle
+from dgacrl.train.factory import build_models, fit_on_dataset, models_config, window_config
+from dgacrl.train.module import JointModule, LossWeights, OptimConfig
+
+
+class ThroughputMeter(Callback):
+    """Training samples per second over the run (excluding validation)."""
+
+    def __init__(self):
+        self.samples, self.seconds, self._t0 = 0, 0.0, None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self._t0 = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.seconds += time.perf_counter() - self._t0
+        self.samples += batch.batch_size[0]
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.seconds if self.seconds else float("nan")
+
+
+def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L.Trainer:
+    """The Lightning Trainer of every dgacrl training stage (CPU, progress bar, CSV + TensorBoard logs,
+    a ``last.ckpt`` every ``checkpoint_every`` steps)."""
+    ckpt = ModelCheckpoint(dirpath=os.path.join(out, "checkpoints"), save_last=True, save_top_k=0,
+                           every_n_train_steps=cfg.checkpoint_every)
+    loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
+               TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
+    return L.Trainer(
+        accelerator="auto", devices=1, max_steps=max_steps, logger=loggers, callbacks=[ckpt, *callbacks],
+        log_every_n_steps=cfg.log_every, val_check_interval=cfg.val_every if val else None,
+        check_val_every_n_epoch=None, limit_val_batches=1.0 if val else 0, gradient_clip_val=cfg.grad_clip,
+        enable_model_summary=False, num_sanity_val_steps=0,
+    )
+
+
+def run_pretrain(cfg: PretrainConfig) -> dict:
+    from dgacrl.eval.pretrain_metrics import dynamics_metrics, policy_metrics, value_metrics
+
+    cfg.validate()
+    torch.set_num_threads(cfg.trainer.threads)
+    L.seed_everything(cfg.seed, verbose=False)
+    os.makedirs(cfg.out, exist_ok=True)
+    window = window_config(cfg.model, indicator=cfg.indicator)
+    dm = EpisodeDataModule(cfg.data, window, batch_size=cfg.trainer.batch_size, val_fraction=cfg.val_fraction,
+                           seed=cfg.seed)
+    mc = models_config(cfg.model, dm.train_set.dims, vocab_size=len(dm.vocab))
+    models = build_models(mc)
+    fit_on_dataset(models, dm.train_set, seed=cfg.seed)
+    policy, dynamics, value = models["policy"], models["dynamics"], models["value"]
+    module = JointModule(policy, dynamics, value, LossWeights(),
+                         OptimConfig(cfg.trainer.lr, cfg.trainer.weight_decay, cfg.trainer.grad_clip),
+                         hparams={"model": mc.to_dict(), "window": asdict(window), "vocab": dm.vocab.to_list()})
+    meter = ThroughputMeter()
+    trainer = make_trainer(cfg.out, cfg.trainer, [meter], cfg.trainer.max_steps, val=dm.val_set is not None)
+    last = os.path.join(cfg.out, "checkpoints", "last.ckpt")
+    resume = last if os.path.isfile(last) else None
+    if resume:
+        print(f"[pretrain] resuming from {resume}", flush=True)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=resume)
+    train_s = time.perf_counter() - t0
+    bundle = save_bundle(os.path.join(cfg.out, "models.pt"), models, mc, window, dm.vocab,
+                         extra={"stage": "pretrain", "steps": int(trainer.global_step)})
+    print(f"[pretrain] {trainer.global_step} steps in {train_s:.0f} s; bundle: {bundle}", flush=True)
+
+    for m in (policy, dynamics, value):
+        m.eval()
+    eval_set = dm.val_set or dm.train_set
+    metrics = {"dynamics": dynamics_metrics(dynamics, eval_set, max_windows=cfg.metrics.dynamics_windows,
+                                            seed=cfg.seed),
+               "value": value_metrics(value, eval_set)}
+    print(f"[pretrain] dynamics: {json.dumps(metrics['dynamics'])}", flush=True)
+    print(f"[pretrain] value: {json.dumps(metrics['value'])}", flush=True)
+    if cfg.metrics.policy_episodes > 0:
+        instruction = _instruction_for(cfg.metrics.policy_task, dm.vocab)
+        mean_action = dm.train_set.action_stats()[0].numpy()
+        metrics["policy"] = policy_metrics(policy, window, dm.vocab.id(instruction), mean_action,
+                                           task=cfg.metrics.policy_task, embodiment=cfg.metrics.policy_embodiment,
+                                           episodes=cfg.metrics.policy_episodes, seed=cfg.metrics.first_eval_seed)
+        print(f"[pretrain] policy: {json.dumps(metrics['policy'])}", flush=True)
+    metrics["throughput"] = {"joint_train_samples_per_s": meter.samples_per_s, "train_seconds": train_s,
+                             "steps": int(trainer.global_step), "batch_size": cfg.trainer.batch_size}
+    metrics["data"] = {"train_episodes": dm.train_set.num_episodes,
+                       "val_episodes": dm.val_set.num_episodes if dm.val_set else 0,
+                       "train_windows": len(dm.train_set), "evaluated_on": "val" if dm.val_set else "train"}
+    with open(os.path.join(cfg.out, "metrics.json"), "w") as f:
+        json.dump(metrics, f, indent=2)
+    return metrics
+
+
+def _instruction_for(task: str, vocab) -> str:
+    from dgacrl.envs.registry import TASKS
+
+    instruction = TASKS[task][0]().instruction
+    vocab.id(instruction)  # raises with the vocabulary if the corpus never showed this task
+    return instruction

@@ -1,0 +1,187 @@
+"""The simulated human-video corpus: valid episodes in the on-disk format, the reward convention,
+resuming without overwriting, skipped invalid episodes, the variability model, the CLI, the validator."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from dgacrl import keys
+from dgacrl.cli import main
+from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig, parse_mixture
+from dgacrl.data.episode import EpisodeFormatError, list_episodes, load_episode, validate_tensordict
+from dgacrl.experts import human_recorder as hr
+from dgacrl.experts.waypoints import Phase
+
+MIXTURE = ["box", "push", "lift", "move", "push_box"]
+
+
+def _cfg(out, episodes=4, **kw):
+    return RecordHumanConfig(out=str(out), episodes=episodes, mixture=MIXTURE, **kw)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    out = tmp_path_factory.mktemp("corpus")
+    summary = hr.record_corpus(_cfg(out, episodes=5), progress=False)
+    return out, summary
+
+
+def test_recorded_episodes_are_valid_and_follow_the_reward_convention(corpus):
+    out, summary = corpus
+    paths = list_episodes(out)
+    assert [p.name for p in paths] == [f"episode_{i:06d}" for i in range(5)]
+    for p in paths:
+        td, meta = load_episode(p)
+        T = meta["length"]
+        assert T >= 2 and td.batch_size == torch.Size([T])
+        assert td[keys.TOKENS].shape == (T, 8, 29) and td[keys.TRACKS].shape == (T, 64, 3)
+        assert td[keys.ACTION].shape == (T, 20) and td[keys.WRIST].shape == (T, 20)
+        assert torch.equal(td[keys.ACTION][-1], td[keys.ACTION][-2])  # last frame repeats the action
+        r = td[keys.REWARD]
+        assert r[-1].item() in (1.0, -1.0) and torch.all(r[:-1] == 0)  # r_T on the last frame only
+        assert meta["success"] == (r[-1].item() > 0)
+        assert torch.allclose(td[keys.CAM_EXTRINSICS], td[keys.CAM_EXTRINSICS][0].expand(T, 4, 4))
+        assert meta["embodiment"] == "hand" and meta["source"] == "sim_human"
+        assert meta["task"] in MIXTURE and meta["control_dt"] == pytest.approx(0.1)
+        K = np.asarray(meta["intrinsics"])
+        assert K.shape == (3, 3) and K[0, 0] > 0 and K[0, 2] == meta["image_size"][1] / 2
+        assert isinstance(meta["seed"], int) and meta["noise"] >= 0 and meta["index"] == int(p.name[-6:])
+        noun = "box" if meta["task"] == "push_box" else "cube"
+        assert noun in meta["instruction"]
+    assert summary["episodes"] == 5 and summary["run"]["written"] == 5
+    assert sum(row["episodes"] for row in summary["per_task"].values()) == 5
+    assert json.loads((out / "corpus.json").read_text())["successes"] == summary["successes"]
+
+
+def test_first_frame_is_the_reset_observation(corpus):
+    out, _ = corpus
+    td, meta = load_episode(out / "episode_000000")
+    from dgacrl.envs import make_env
+
+    env = make_env(meta["task"], "hand", task_kwargs=meta["task_kwargs"])
+    obs, _ = env.reset(seed=meta["seed"])
+    assert env.instruction == meta["instruction"]
+    np.testing.assert_allclose(td[keys.TOKENS][0].numpy(), obs[keys.TOKENS], atol=1e-6)
+    np.testing.assert_allclose(td[keys.TRACKS][0].numpy(), obs[keys.POINTS][:, -1], atol=1e-6)
+
+
+def test_resume_continues_after_the_last_episode_and_matches_one_go(corpus, tmp_path):
+    out, _ = corpus
+    resumed = tmp_path / "resumed"
+    shutil.copytree(out, resumed)
+    before = (resumed / "episode_000004" / "data" / "action.memmap").read_bytes()
+    summary = hr.record_corpus(_cfg(resumed, episodes=2), progress=False)
+    assert summary["run"]["first_index"] == 5 and summary["episodes"] == 7
+    assert (resumed / "episode_000004" / "data" / "action.memmap").read_bytes() == before
+    one_go = tmp_path / "one_go"
+    hr.record_corpus(_cfg(one_go, episodes=7), progress=False)
+    for i in (5, 6):
+        a, ma = load_episode(resumed / f"episode_{i:06d}")
+        b, mb = load_episode(one_go / f"episode_{i:06d}")
+        assert (ma["seed"], ma["task"], ma["noise"]) == (mb["seed"], mb["task"], mb["noise"])
+        assert torch.equal(a[keys.ACTION], b[keys.ACTION])
+
+
+def test_invalid_episodes_are_skipped_and_counted(tmp_path, monkeypatch):
+    real, calls = hr.rollout, {"n": 0}
+
+    def unstable_first(*args, **kwargs):  # the first attempt "goes unstable"
+        calls["n"] += 1
+        return None if calls["n"] == 1 else real(*args, **kwargs)
+
+    monkeypatch.setattr(hr, "rollout", unstable_first)
+    summary = hr.record_corpus(_cfg(tmp_path / "a", episodes=2), progress=False)
+    assert summary["run"]["skipped_invalid"] == 1 and summary["episodes"] == 2
+    assert load_episode(tmp_path / "a" / "episode_000000")[1]["attempt"] == 1
+    monkeypatch.setattr(hr, "rollout", lambda *a, **k: None)
+    summary = hr.record_corpus(_cfg(tmp_path / "b", episodes=1, max_retries=2), progress=False)
+    assert summary["run"]["gave_up_indices"] == [0] and summary["run"]["skipped_invalid"] == 3
+    assert summary["episodes"] == 0 and not list((tmp_path / "b").glob("episode_*"))
+
+
+def test_rgb_and_tracker_imperfections(tmp_path):
+    cfg = _cfg(tmp_path, episodes=1, rgb=True, image_size=[32, 40], point_dropout=0.2, point_noise=0.002)
+    hr.record_corpus(cfg, progress=False)
+    td, meta = load_episode(tmp_path / "episode_000000")
+    assert td[keys.RGB].shape == (meta["length"], 32, 40, 3) and td[keys.RGB].dtype == torch.uint8
+    assert td[keys.RGB].float().std() > 5  # a real image, not a blank
+    visible = td[keys.TRACK_VISIBLE][1:]
+    assert 0.1 < 1 - visible.float().mean().item() < 0.3  # ~20% dropped
+    assert meta["point_dropout"] == 0.2 and meta["image_size"] == [32, 40]
+
+
+def test_variability_model():
+    var = HumanVariabilityConfig()
+    rng = np.random.default_rng(0)
+    specs = [hr.sample_spec(rng, {"box": 3.0, "lift": 1.0}, var) for _ in range(2000)]
+    noise = np.array([s.noise for s in specs])
+    assert abs(np.mean(noise > var.noise_max) - var.tail_prob) < 0.03
+    assert noise.max() <= var.tail_noise[1] and noise.min() >= 0
+    assert abs(np.mean([s.task == "box" for s in specs]) - 0.75) < 0.03
+    assert all(var.speed[0] <= s.speed <= var.speed[1] for s in specs)
+    push = hr.sample_spec(np.random.default_rng(1), {"push": 1.0}, var)
+    assert push.task_kwargs["direction"] in ("left", "right", "forward", "back")
+
+    phases = [Phase("approach", lambda o: (np.zeros(3), 0.5, 0.0), max_step=0.03),
+              Phase("close", lambda o: (np.zeros(3), None, 1.0), hold=5),
+              Phase("hold", lambda o: (np.zeros(3), None, 1.0), hold=1000)]
+    spec = hr.EpisodeSpec("lift", {}, 0, 0.1, speed=0.5, approach_yaw=0.2, approach_height=0.03,
+                          extra_holds=[3, 2])
+    out = hr.humanize(phases, spec)
+    pos, yaw, _ = out[0].waypoint({})
+    assert pos[2] == pytest.approx(0.03) and yaw == pytest.approx(0.7) and out[0].max_step == pytest.approx(0.015)
+    assert out[1].waypoint({})[1] is None and out[1].hold == 8 and out[2].hold == 1000
+
+
+def test_mixture_and_config_errors():
+    assert parse_mixture(["box:0.3", "lift"]) == {"box": 0.3, "lift": 1.0}
+    with pytest.raises(ValueError, match="mixture entry 'lift:x' must be TASK or TASK:WEIGHT"):
+        parse_mixture(["lift:x"])
+    with pytest.raises(ValueError, match="lists 'box' twice"):
+        parse_mixture(["box", "box:2"])
+    with pytest.raises(ValueError, match=r"unknown task\(s\) \['fly'\]; choose from \['box', 'lift'"):
+        RecordHumanConfig(out="x", mixture=["box", "fly"]).validate()
+    with pytest.raises(ValueError, match="variability.speed must be"):
+        RecordHumanConfig(out="x", variability=HumanVariabilityConfig(speed=[1.3, 0.7])).validate()
+
+
+def test_cli_records_and_summarizes(tmp_path, capsys):
+    main(["record-human", f"out={tmp_path}/c", "episodes=3", "mixture=[push,lift]", f"hydra.run.dir={tmp_path}/h"])
+    text = capsys.readouterr().out
+    assert "[record-human] wrote 3 episodes (0..2)" in text and "success rate" in text
+    summary = json.loads((tmp_path / "c" / "corpus.json").read_text())
+    assert summary["episodes"] == 3 and set(summary["per_task"]) <= {"push", "lift"}
+    assert summary["run"]["episodes_per_s"] > 0
+    with pytest.raises(SystemExit, match=r"unknown task\(s\) \['fly'\]"):
+        main(["record-human", f"out={tmp_path}/d", "mixture=[fly]", f"hydra.run.dir={tmp_path}/h"])
+    with pytest.raises(SystemExit, match="episodes must be >= 1"):
+        main(["record-human", f"out={tmp_path}/d", "episodes=0", f"hydra.run.dir={tmp_path}/h"])
+    with pytest.raises(SystemExit, match="out is required"):
+        main(["record-human", f"hydra.run.dir={tmp_path}/h"])
+
+
+def test_validator_rejects_truncated_and_missing_fields(corpus, tmp_path):
+    out, _ = corpus
+    bad = tmp_path / "episode_000000"
+    shutil.copytree(out / "episode_000000", bad)
+    tokens = bad / "data" / "tokens.memmap"
+    size = tokens.stat().st_size
+    os.truncate(tokens, size - 100)
+    with pytest.raises(EpisodeFormatError, match=r"field 'tokens': data/tokens.memmap has \d+ bytes.*truncated"):
+        load_episode(bad)
+    assert tokens.stat().st_size == size - 100  # loading did not pad the file
+
+    shutil.copy(out / "episode_000000" / "data" / "tokens.memmap", tokens)
+    (bad / "data" / "reward.memmap").unlink()
+    with pytest.raises(EpisodeFormatError, match="field 'reward' has no data file"):
+        load_episode(bad)
+
+    td, meta = load_episode(out / "episode_000001")
+    with pytest.raises(EpisodeFormatError, match="missing field 'point_tracks'"):
+        validate_tensordict(td.exclude(keys.TRACKS), meta)
+    with pytest.raises(EpisodeFormatError, match="metadata lacks 'instruction'"):
+        validate_tensordict(td, {k: v for k, v in meta.items() if k != "instruction"})
