@@ -120,3 +120,9 @@ def test_franka_runs_the_interactions(task, kw):
     stats = evaluate(env, expert.act, episodes=2, seed=0, reset=expert.reset)
     assert stats.successes == 2 and stats.invalid == 0, stats.as_dict()
     env.close()
+
+
+def test_infeasible_layout_constraints_fail_loudly():
+    env = make_env("move", "hand", task_kwargs={"min_travel": 5.0})
+    with pytest.raises(RuntimeError, match="MoveTask: no acceptable layout in 10000 samples"):
+        env.reset(seed=0)

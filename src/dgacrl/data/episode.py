@@ -213,7 +213,8 @@ def episode_from_steps(frames: list[dict], actions: list[np.ndarray], rewards: l
     """Assemble an episode TensorDict from per-frame observation dicts (the env's keys) and actions.
 
     ``frames[t]`` is the observation at t (T frames), ``actions[t]`` the action taken at t (the last
-    frame repeats the previous action), ``rewards[t]`` the reward received after it.
+    frame repeats the previous action), ``rewards[t]`` the reward on arriving at frame t (so
+    ``rewards[0] = 0`` and the sparse r_T sits on the last frame).
     """
     T = len(frames)
     if not (len(actions) == len(rewards) == T):

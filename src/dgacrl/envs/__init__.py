@@ -1,6 +1,7 @@
 """MuJoCo environments: scene, embodiments (Franka, human hand), tasks, observations, wrappers.
 
-``import dgacrl.envs`` registers the Gymnasium IDs (``dgacrl/FrankaBox-v0``, ``dgacrl/HandBox-v0``).
+``import dgacrl.envs`` registers the Gymnasium IDs (``dgacrl/FrankaBox-v0``, ``dgacrl/HandBox-v0``, and the
+atomic interactions ``dgacrl/{Franka,Hand}{Push,Lift,Move,PushBox}-v0``).
 """
 
 from dgacrl.envs.manip_env import ManipulationEnv

@@ -15,13 +15,19 @@ from dgacrl.envs.tasks.base import Task
 from dgacrl.envs.tasks.box import BoxConfig, BoxTask
 from dgacrl.envs.tasks.interactions import INTERACTIONS
 
+
+def _task_factory(task_cls: type[Task], cfg_cls: type) -> Callable[..., Task]:
+    """``factory(**task_kwargs) -> task_cls(cfg_cls(**task_kwargs))``."""
+    return lambda **kw: task_cls(cfg_cls(**kw))
+
+
 #: task name -> (factory(**task_kwargs) -> Task, embodiments it runs on)
 TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
     "box": (lambda **kw: BoxTask(BoxConfig(**kw)), ("franka", "hand")),
     # atomic interactions in the Box scene (human-video corpus, instruction proposer); parameters such
     # as direction="left" / region="center" come through task_kwargs
-    **{name: ((lambda task_cls, cfg_cls: lambda **kw: task_cls(cfg_cls(**kw)))(task_cls, cfg_cls),
-              ("franka", "hand")) for name, (task_cls, cfg_cls) in INTERACTIONS.items()},
+    **{name: (_task_factory(task_cls, cfg_cls), ("franka", "hand"))
+       for name, (task_cls, cfg_cls) in INTERACTIONS.items()},
 }
 EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
     "franka": Franka,

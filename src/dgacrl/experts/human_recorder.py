@@ -30,8 +30,7 @@ import numpy as np
 
 from dgacrl import keys
 from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig
-from dgacrl.data.episode import (EPISODE_PREFIX, META_FILE, episode_dir, episode_from_steps, make_meta,
-                                 save_episode)
+from dgacrl.data.episode import EPISODE_PREFIX, META_FILE, episode_from_steps, make_meta, save_episode
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
 SOURCE = "sim_human"

@@ -11,8 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from dgacrl import keys
-from dgacrl.envs.tasks.interactions import (DIRECTIONS, REGIONS, LiftConfig, MoveConfig, PushBoxConfig,
-                                            PushConfig)
+from dgacrl.envs.tasks.interactions import DIRECTIONS, REGIONS, LiftConfig, MoveConfig, PushBoxConfig, PushConfig
 from dgacrl.experts.box import pick_phases, place_phases
 from dgacrl.experts.waypoints import Phase, WaypointExpert, grasp_yaw, token_pose
 
