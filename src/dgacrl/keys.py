@@ -65,3 +65,15 @@ ADVANTAGE = "advantage"  # A_hat (Eq. advantage)
 # --- Model internals (models/policy.py): the encoded policy context h_t, exchanged with DGAC ----------
 CONTEXT = "context"  # [B, Lc, W] conditioning tokens of the policy encoder (h_t of Eq. comp_fm, encoded)
 CONTEXT_MASK = "context_mask"  # [B, Lc] bool, True where a conditioning token is real
+
+# --- Self-improvement (DGAC, advantage-conditioned update) -----------------------------------------
+REPAIRED = "repaired"  # [B] bool, DGAC relabeled the action chunk of this failed window
+RECOVERABLE = "recoverable"  # [B] bool, passed the delta_v / delta_s recoverability test
+RETRIEVED_INDEX = "retrieved_index"  # [B] long, index of the reference state o~_t in D_succ (-1 if none)
+SIMILARITY = "similarity"  # [B] sim(o_t, o~_t)
+VALUE_GAP = "value_gap"  # [B] |V(o~_t) - V(o_t)|
+PRED_VALUE = "pred_value"  # [B] V(o^_{t+H-1}) of the selected candidate
+VALUE_GAIN = "value_gain"  # [B] predicted value gain V(o^*_{t+H-1}) - V(o_t)
+ORIGINAL_ACTION = "original_action_chunk"  # [B, H, 20] the action chunk before relabeling
+SAMPLE_WEIGHT = "sample_weight"  # [B] per-sample loss weight (AWR)
+SPLIT = "split"  # [B] int: 0 success, 1 fail, 2 repair (experience store)
