@@ -5,6 +5,8 @@ Commands (each a Hydra config in ``conf/``):
   expert-success   expert success table over embodiments × noise levels
   record-human     record the human-video corpus (floating hand) in the on-disk episode format
   pretrain         joint pretraining of policy, dynamics and value on a corpus; metrics.json
+  improve          the self-improvement pipeline (adaptation, BC, DGAC iterations); results.json, report.md
+  eval             evaluate the final policy of a finished improve run on evaluation seeds
   record-human     record the simulated human-video corpus (``out=DIR episodes=N``)
 """
 
@@ -27,9 +29,12 @@ class Command:
 
 
 def _commands() -> dict[str, Command]:
-    from dgacrl.config import DemoConfig, ExpertSuccessConfig, PretrainConfig, RecordHumanConfig
+    from dgacrl.config import (DemoConfig, EvalConfig, ExpertSuccessConfig, ImproveConfig, PretrainConfig,
+                               RecordHumanConfig)
     from dgacrl.eval.expert_jobs import run_demo, run_expert_success
     from dgacrl.experts.human_recorder import run_record_human
+    from dgacrl.eval.run_eval import run_eval
+    from dgacrl.improve.loop import run_improve
     from dgacrl.train.pretrain import run_pretrain
 
     return {
@@ -37,6 +42,8 @@ def _commands() -> dict[str, Command]:
         "expert-success": Command("expert_success", run_expert_success, ExpertSuccessConfig),
         "record-human": Command("record_human", run_record_human, RecordHumanConfig),
         "pretrain": Command("pretrain", run_pretrain, PretrainConfig),
+        "improve": Command("improve", run_improve, ImproveConfig),
+        "eval": Command("eval", run_eval, EvalConfig),
     }
 
 

@@ -220,9 +220,150 @@ def parse_mixture(entries: list[str]) -> dict[str, float]:
     return weights
 
 
+@dataclass
+class ProfileSchema:
+    name: str = "quick"
+    human_episodes: int = 150
+    pretrain_steps: int = 500
+    adapt_episodes: int = 30
+    adapt_steps: int = 150
+    demos: int = 25
+    demo_noise: float = 0.25
+    bc_steps: int = 300
+    iterations: int = 2
+    rollouts_per_iter: int = 20
+    finetune_steps: int = 100
+    stage_eval_episodes: int = 10
+    eval_episodes: int = 20
+    repair_stride: int = 5
+    batch_size: int = 32
+
+    def validate(self) -> None:
+        for name in ("human_episodes", "pretrain_steps", "demos", "bc_steps", "rollouts_per_iter",
+                     "stage_eval_episodes", "eval_episodes", "repair_stride", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"profile.{name} must be >= 1, got {getattr(self, name)}.")
+        for name in ("adapt_episodes", "adapt_steps", "iterations", "finetune_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"profile.{name} must be >= 0, got {getattr(self, name)}.")
+        if self.demo_noise < 0:
+            raise ValueError(f"profile.demo_noise must be >= 0, got {self.demo_noise}.")
+
+
+@dataclass
+class DGACSchema:
+    n_candidates: int = 16
+    top_k: int = 8
+    delta_v: float = 0.3
+    delta_s: float = 0.3
+    policy_steps: int = 5
+    dynamics_steps: int = 2
+    batch_size: int = 32
+
+
+@dataclass
+class CFGRLSchema:
+    percentile: float = 70.0
+    p_uncond: float = 0.1
+
+    def validate(self) -> None:
+        if not 0 < self.percentile < 100:
+            raise ValueError(f"cfgrl.percentile must be in (0, 100), got {self.percentile}.")
+        if not 0 <= self.p_uncond < 1:
+            raise ValueError(f"cfgrl.p_uncond must be in [0, 1), got {self.p_uncond}.")
+
+
+@dataclass
+class AWRSchema:
+    beta: float = 0.5
+    max_weight: float = 20.0
+
+    def validate(self) -> None:
+        if self.beta <= 0 or self.max_weight <= 0:
+            raise ValueError(f"awr.beta and awr.max_weight must be > 0, got {self.beta} and {self.max_weight}.")
+
+
+@dataclass
+class LoopTrainerSchema:
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    log_every: int = 25
+    checkpoint_every: int = 100
+    val_every: int = 1_000_000
+    batch_size: int = 32  # set from the profile
+
+
+@dataclass
+class ImproveConfig:
+    """The self-improvement pipeline (one task, robot, method, seed)."""
+
+    task: str = "box"
+    robot: str = "franka"
+    method: str = "dgac"
+    seed: int = 0
+    out: str = "???"
+    pretrained: Any = None
+    cache: str = "outputs/cache"
+    eval_seed: int = 1_000_000
+    guidance: float = 1.5
+    execute: Any = None
+    threads: int = 2
+    profile: ProfileSchema = field(default_factory=ProfileSchema)
+    dgac: DGACSchema = field(default_factory=DGACSchema)
+    cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
+    awr: AWRSchema = field(default_factory=AWRSchema)
+    trainer: LoopTrainerSchema = field(default_factory=LoopTrainerSchema)
+    model: Any = None
+
+    def validate(self) -> "ImproveConfig":
+        from dgacrl.improve.methods import get_method
+        from dgacrl.improve.rollouts import EVAL_SEED_BASE
+
+        _check_embodiments(self.task, [self.robot])
+        get_method(self.method)
+        if not 0 <= self.seed < 9:
+            raise ValueError(f"seed must be in 0..8 (training seeds are derived from it below {EVAL_SEED_BASE}), "
+                             f"got seed={self.seed}.")
+        if self.eval_seed < EVAL_SEED_BASE:
+            raise ValueError(f"eval_seed={self.eval_seed} overlaps the training seeds; use eval_seed >= "
+                             f"{EVAL_SEED_BASE}.")
+        if self.guidance < 0:
+            raise ValueError(f"guidance must be >= 0, got {self.guidance}.")
+        if not 0 <= self.dgac.delta_s <= 1 or self.dgac.delta_v < 0:
+            raise ValueError(f"dgac.delta_s must be in [0, 1] and dgac.delta_v >= 0, got {self.dgac.delta_s} and "
+                             f"{self.dgac.delta_v}.")
+        self.profile.validate()
+        self.cfgrl.validate()
+        self.awr.validate()
+        return self
+
+
+@dataclass
+class EvalConfig:
+    """Evaluate the final policy of a finished improve run."""
+
+    run: str = "???"
+    episodes: int = 50
+    seed: int = 2_000_000
+    threads: int = 2
+
+    def validate(self) -> "EvalConfig":
+        from dgacrl.improve.rollouts import EVAL_SEED_BASE
+
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got episodes={self.episodes}.")
+        if self.seed < EVAL_SEED_BASE:
+            raise ValueError(f"seed={self.seed} overlaps the training seeds (< {EVAL_SEED_BASE}); "
+                             f"use seed >= {EVAL_SEED_BASE}.")
+        return self
+
+
 def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="demo_schema", node=DemoConfig)
     cs.store(name="expert_success_schema", node=ExpertSuccessConfig)
     cs.store(name="record_human_schema", node=RecordHumanConfig)
     cs.store(name="pretrain_schema", node=PretrainConfig)
+    cs.store(name="improve_schema", node=ImproveConfig)
+    cs.store(name="eval_schema", node=EvalConfig)

@@ -17,29 +17,17 @@ def _identity(batch):
     return batch
 
 
-class EpisodeDataModule(L.LightningDataModule):
-    """Train/val ``EpisodeWindows`` from ``root`` (or explicit episode lists), split by episode.
+class WindowDataModule(L.LightningDataModule):
+    """Batches of any window dataset with ``__getitems__`` (``EpisodeWindows``, ``LabeledWindows``):
+    endless random sampling with replacement for training (set ``max_steps``), in order for validation."""
 
-    Batches are TensorDicts ``[B]`` gathered in one call (``EpisodeWindows.__getitems__``).
-    """
-
-    def __init__(self, root: str | Path | None = None, window: WindowConfig = WindowConfig(), batch_size: int = 32,
-                 val_fraction: float = 0.1, seed: int = 0, train_episodes: list | None = None,
-                 val_episodes: list | None = None, vocab: InstructionVocab | None = None):
+    def __init__(self, train_set, val_set=None, batch_size: int = 32, seed: int = 0):
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size=}")
-        self.window, self.batch_size, self.seed = window, batch_size, seed
-        if train_episodes is None:
-            if root is None:
-                raise ValueError("Give a dataset directory (root) or explicit train_episodes.")
-            train_episodes, val_episodes = split_episodes(list_episodes(root), val_fraction, seed)
-        train_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in train_episodes]
-        val_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in (val_episodes or [])]
-        self.vocab = vocab if vocab is not None else InstructionVocab(
-            dict.fromkeys(m["instruction"] for _, m in train_episodes + val_episodes))
-        self.train_set = EpisodeWindows(train_episodes, window, self.vocab)
-        self.val_set = EpisodeWindows(val_episodes, window, self.vocab) if val_episodes else None
+        if len(train_set) == 0:
+            raise ValueError("The training set is empty: nothing to train on.")
+        self.train_set, self.val_set, self.batch_size, self.seed = train_set, val_set, batch_size, seed
 
     def train_dataloader(self) -> DataLoader:
         g = torch.Generator().manual_seed(self.seed)
@@ -50,3 +38,26 @@ class EpisodeDataModule(L.LightningDataModule):
         if self.val_set is None:
             return []
         return DataLoader(self.val_set, batch_size=max(self.batch_size, 64), shuffle=False, collate_fn=_identity)
+
+
+class EpisodeDataModule(WindowDataModule):
+    """Train/val ``EpisodeWindows`` from ``root`` (or explicit episode lists), split by episode.
+
+    Batches are TensorDicts ``[B]`` gathered in one call (``EpisodeWindows.__getitems__``).
+    """
+
+    def __init__(self, root: str | Path | None = None, window: WindowConfig = WindowConfig(), batch_size: int = 32,
+                 val_fraction: float = 0.1, seed: int = 0, train_episodes: list | None = None,
+                 val_episodes: list | None = None, vocab: InstructionVocab | None = None):
+        self.window = window
+        if train_episodes is None:
+            if root is None:
+                raise ValueError("Give a dataset directory (root) or explicit train_episodes.")
+            train_episodes, val_episodes = split_episodes(list_episodes(root), val_fraction, seed)
+        train_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in train_episodes]
+        val_episodes = [load_episode(e) if isinstance(e, (str, Path)) else e for e in (val_episodes or [])]
+        self.vocab = vocab if vocab is not None else InstructionVocab(
+            dict.fromkeys(m["instruction"] for _, m in train_episodes + val_episodes))
+        super().__init__(EpisodeWindows(train_episodes, window, self.vocab),
+                         EpisodeWindows(val_episodes, window, self.vocab) if val_episodes else None,
+                         batch_size=batch_size, seed=seed)

@@ -205,3 +205,46 @@ class LiveHistory:
             keys.INSTRUCTION_ID: torch.tensor([self.instruction_id]),
             keys.INDICATOR: torch.tensor([self.indicator]),
         }, batch_size=[1])
+
+
+class LabeledWindows(Dataset):
+    """A subset of ``EpisodeWindows`` with per-window labels for policy extraction.
+
+    ``indices [N]`` global frame indices of ``base``; optional per-window ``indicator [N]`` (I),
+    ``weight [N]`` (AWR) and relabeled ``action_chunk [N, H, 20]`` with a ``relabeled [N]`` mask (DGAC
+    repairs) overwrite what ``base`` would return.
+    """
+
+    def __init__(self, base: EpisodeWindows, indices: torch.Tensor, indicator: torch.Tensor | None = None,
+                 weight: torch.Tensor | None = None, action_chunk: torch.Tensor | None = None,
+                 relabeled: torch.Tensor | None = None):
+        n = len(indices)
+        for name, value in (("indicator", indicator), ("weight", weight), ("relabeled", relabeled)):
+            if value is not None and len(value) != n:
+                raise ValueError(f"{name} has {len(value)} entries for {n} windows.")
+        if (action_chunk is None) != (relabeled is None):
+            raise ValueError("Give action_chunk and relabeled together.")
+        self.base, self.indices = base, torch.as_tensor(indices, dtype=torch.long)
+        self.indicator, self.weight = indicator, weight
+        self.action_chunk, self.relabeled = action_chunk, relabeled
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> TensorDict:
+        return self.__getitems__([i])[0]
+
+    def __getitems__(self, idx) -> TensorDict:
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        td = self.base.__getitems__(self.indices[idx])
+        if self.indicator is not None:
+            td[keys.INDICATOR] = self.indicator[idx].long()
+        if self.weight is not None:
+            td[keys.SAMPLE_WEIGHT] = self.weight[idx].float()
+        if self.action_chunk is not None:
+            rel = self.relabeled[idx]
+            chunk = torch.where(rel[:, None, None], self.action_chunk[idx], td[keys.ACTION_CHUNK])
+            td[keys.ACTION_CHUNK] = chunk
+            td[keys.ACTION_MASK] = torch.where(rel[:, None], torch.ones_like(td[keys.ACTION_MASK]),
+                                               td[keys.ACTION_MASK])
+        return td

@@ -36,6 +36,7 @@ class Phase:
     max_step: float = 0.03  # m of commanded motion per control step
     noisy: bool = True  # apply the persistent waypoint offset
     group: str | None = None  # phases of one group share their offset (e.g. descend and close)
+    yaw_tol: float | None = None  # rad; if set, the phase also waits for the measured yaw to reach its own
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,8 @@ class WaypointExpert:
         if not self.done:
             self._steps_in_phase += 1
             reached = np.linalg.norm(wrist[0:3] - target) < phase.tol
+            if phase.yaw_tol is not None:
+                reached = reached and abs(_wrap(yaw - float(np.arctan2(wrist[4], wrist[3])))) < phase.yaw_tol
             if (reached and self._steps_in_phase >= self._holds[self.phase]) or \
                     self._steps_in_phase >= phase.timeout:
                 self.phase += 1

@@ -54,9 +54,12 @@ class JointModule(L.LightningModule):
 
     def __init__(self, policy: torch.nn.Module, dynamics: torch.nn.Module, value: torch.nn.Module,
                  weights: LossWeights = LossWeights(), optim: OptimConfig = OptimConfig(),
-                 hparams: dict | None = None):
+                 hparams: dict | None = None, policy_objective: torch.nn.Module | None = None):
         super().__init__()
         self.policy, self.dynamics, self.value = policy, dynamics, value
+        # A TorchRL LossModule over the policy (e.g. CFGRL with indicator dropout, AWR weights); default:
+        # the plain flow-matching BC loss of the policy.
+        self.policy_objective = policy_objective
         self.weights, self.optim = weights, optim
         self.save_hyperparameters({"weights": asdict(weights), "optim": asdict(optim), **(hparams or {})})
 
@@ -66,7 +69,8 @@ class JointModule(L.LightningModule):
         terms: dict[str, torch.Tensor] = {}
         total = torch.zeros((), device=self.device)
         if w.policy > 0:
-            out = self.policy.loss(batch)
+            out = dict(self.policy_objective(batch).items()) if self.policy_objective is not None \
+                else self.policy.loss(batch)
             terms.update(out)
             total = total + w.policy * out["loss_policy"]
         if w.dynamics > 0:

@@ -13,12 +13,12 @@ from dataclasses import asdict
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.callbacks import Callback
 
 from dgacrl.config import PretrainConfig
 from dgacrl.data.datamodule import EpisodeDataModule
 from dgacrl.train.bundle import save_bundle
+from dgacrl.train.fit import make_trainer
 from dgacrl.train.factory import build_models, fit_on_dataset, models_config, window_config
 from dgacrl.train.module import JointModule, LossWeights, OptimConfig
 
@@ -39,21 +39,6 @@ class ThroughputMeter(Callback):
     @property
     def samples_per_s(self) -> float:
         return self.samples / self.seconds if self.seconds else float("nan")
-
-
-def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L.Trainer:
-    """The Lightning Trainer of every dgacrl training stage (CPU, progress bar, CSV + TensorBoard logs,
-    a ``last.ckpt`` every ``checkpoint_every`` steps)."""
-    ckpt = ModelCheckpoint(dirpath=os.path.join(out, "checkpoints"), save_last=True, save_top_k=0,
-                           every_n_train_steps=cfg.checkpoint_every)
-    loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
-               TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
-    return L.Trainer(
-        accelerator="auto", devices=1, max_steps=max_steps, logger=loggers, callbacks=[ckpt, *callbacks],
-        log_every_n_steps=cfg.log_every, val_check_interval=cfg.val_every if val else None,
-        check_val_every_n_epoch=None, limit_val_batches=1.0 if val else 0, gradient_clip_val=cfg.grad_clip,
-        enable_model_summary=False, num_sanity_val_steps=0,
-    )
 
 
 def run_pretrain(cfg: PretrainConfig) -> dict:

@@ -1,0 +1,41 @@
+# `dgacrl improve task=box robot=franka method=dgac seed=0 out=DIR`: the self-improvement pipeline.
+# human videos -> pretrain -> robot adaptation -> BC on 25 demos -> 2 x (rollouts, fine-tune f/V,
+# DGAC repair, advantage-conditioned update) -> evaluation. `-m method=bc,awr,recap,dgac seed=0,1,2`.
+defaults:
+  - improve_schema
+  - profile: quick
+  - model: cpu
+  - _self_
+
+task: box
+robot: franka
+method: dgac          # bc | awr | recap | dgac | v1..v5 (dgacrl/improve/methods.py)
+seed: 0
+out: ${hydra:runtime.output_dir}
+pretrained: null      # a models.pt to start from (skips recording + pretraining)
+cache: outputs/cache  # pretraining/adaptation artifacts shared by runs with the same settings
+eval_seed: 1000000    # first evaluation seed (all training/tuning seeds are below 1,000,000)
+guidance: 1.5         # CFG weight when deploying advantage-conditioned policies (1 = conditional only)
+execute: null         # actions played per sampled chunk (null: H // 2)
+threads: 2
+dgac:
+  n_candidates: 16    # paper N
+  top_k: 8
+  delta_v: 0.3
+  delta_s: 0.3
+  policy_steps: 5
+  dynamics_steps: 2
+  batch_size: 32
+cfgrl:
+  percentile: 70.0    # paper: epsilon = 70th percentile of the advantages
+  p_uncond: 0.1       # indicator dropout (trains the unconditional branch)
+awr:
+  beta: 0.5
+  max_weight: 20.0
+trainer:
+  lr: 1.0e-4
+  weight_decay: 1.0e-4
+  grad_clip: 1.0
+  log_every: 25
+  checkpoint_every: 100
+  val_every: 1000000

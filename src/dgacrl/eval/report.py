@@ -1,0 +1,102 @@
+"""``report.md`` of an improve run: the success table and plots (success per stage; advantage
+distributions of failed / repaired / successful states, as in the paper's appendix figure)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SPLIT_NAMES = {0: "successful", 1: "failed", 2: "repaired"}
+
+
+def stage_rows(results: dict) -> list[tuple[str, dict]]:
+    rows = list(results["stages"].items())
+    rows.append(("final", {**results["final"], "episodes": results["eval_episodes"]}))
+    return rows
+
+
+def plot_success(results: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = stage_rows(results)
+    names = [n for n, _ in rows]
+    rates = [100 * r["success_rate"] for _, r in rows]
+    fig, ax = plt.subplots(figsize=(4.5, 3))
+    ax.bar(names, rates, color=["#999999"] + ["#4C72B0"] * (len(names) - 2) + ["#DD8452"])
+    for i, r in enumerate(rates):
+        ax.text(i, r + 1, f"{r:.0f}", ha="center", fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%)")
+    ax.set_title(f"{results['task']}/{results['robot']} — {results['method']} (seed {results['seed']})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def advantage_table(run: Path, iteration: int) -> dict[str, np.ndarray] | None:
+    """Advantages of the windows of an iteration, grouped as successful / failed / repaired."""
+    path = Path(run) / f"iter{iteration}" / "labels.pt"
+    if not path.is_file():
+        return None
+    labels = torch.load(path, weights_only=False)["labels"]
+    adv, split = labels["advantage"].numpy(), labels["split"].numpy()
+    return {name: adv[split == s] for s, name in SPLIT_NAMES.items()}
+
+
+def plot_advantages(run: Path, iterations: int, path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = [(k, advantage_table(run, k)) for k in range(1, iterations + 1)]
+    tables = [(k, t) for k, t in tables if t is not None]
+    if not tables:
+        return None
+    fig, axes = plt.subplots(1, len(tables), figsize=(4.5 * len(tables), 3), squeeze=False)
+    colors = {"successful": "#55A868", "failed": "#C44E52", "repaired": "#4C72B0"}
+    for ax, (k, t) in zip(axes[0], tables):
+        allv = np.concatenate([v for v in t.values() if len(v)])
+        bins = np.linspace(allv.min(), allv.max() + 1e-6, 40)
+        for name, v in t.items():
+            if len(v):
+                ax.hist(v, bins=bins, alpha=0.55, density=True, label=f"{name} ({len(v)})", color=colors[name])
+        ax.set_title(f"advantage distribution, iteration {k}", fontsize=9)
+        ax.set_xlabel("Â")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(run: str | Path, results: dict) -> Path:
+    run = Path(run)
+    lines = [f"# {results['task']} / {results['robot']} — method `{results['method']}`, seed {results['seed']}",
+             "", f"Profile `{results['profile']}`; evaluation seeds from {results['final']['first_eval_seed']} "
+             "(disjoint from every training seed).", "",
+             "| stage | success | episodes | rollouts collected in the next stage |", "|---|---|---|---|"]
+    for name, r in stage_rows(results):
+        roll = r.get("rollouts")
+        roll = f"{roll['successes']}/{roll['episodes']}" if roll else ""
+        ci = f" [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]" if "ci95" in r else ""
+        lines.append(f"| {name} | {100 * r['success_rate']:.0f}%{ci} | {r['episodes']} | {roll} |")
+    if "dgac" in results:
+        d = results["dgac"]
+        lines += ["", f"DGAC: {d['failed_states']} failed states, {d['recoverable']} recoverable, "
+                      f"{d['repaired']} repaired, {d['corrections_per_s']:.1f} states/s."]
+    lines += ["", f"![success per stage]({plot_success(results, run / 'success.png').name})"]
+    adv = plot_advantages(run, len(results["stages"]) - 1, run / "advantages.png")
+    if adv is not None:
+        lines += ["", f"![advantage distributions]({adv.name})"]
+    if "seconds" in results:
+        lines += ["", "Seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in results["seconds"].items())]
+    path = run / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,35 @@
+"""``dgacrl eval run=DIR episodes=K seed=S``: evaluate the final policy of a finished improve run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dgacrl.config import EvalConfig
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    from dgacrl.improve.loop import evaluate_policy
+    from dgacrl.train.bundle import load_bundle
+
+    cfg.validate()
+    run = Path(cfg.run)
+    results_path = run / "results.json"
+    if not results_path.is_file():
+        raise ValueError(f"run={cfg.run!r} has no results.json: it is not a finished `dgacrl improve` run.")
+    results = json.loads(results_path.read_text())
+    models, info = load_bundle(run / "final_policy.pt")
+    guidance = float(info["extra"].get("guidance", results["final"].get("guidance", 1.0)))
+
+    class _Cfg:  # the bits of ImproveConfig evaluate_policy reads
+        task, robot, execute = results["task"], results["robot"], None
+
+    ev = evaluate_policy(_Cfg, models, info, cfg.episodes, cfg.seed, guidance, f"eval {run.name}")
+    out = {"success_rate": ev["success_rate"], "ci95": ev["ci95"], "episodes": ev["episodes"], "seed": cfg.seed,
+           "successes": ev["successes"], "guidance": guidance}
+    (run / f"eval_{cfg.seed}.json").write_text(json.dumps(out, indent=2))
+    lo, hi = ev["ci95"]
+    print(f"[eval] {results['method']} on {results['task']}/{results['robot']}: success {ev['successes']}/"
+          f"{ev['episodes']} = {ev['success_rate']:.0%} (95% CI {lo:.0%}-{hi:.0%}); seeds {cfg.seed}.."
+          f"{cfg.seed + cfg.episodes - 1}; {run / f'eval_{cfg.seed}.json'}", flush=True)
+    return out

@@ -1,0 +1,195 @@
+"""One self-improvement iteration (paper, "Iterative Self-Improvement Loop"):
+
+rollouts of π → D_succ / D_fail; fine-tune f, V on all data (TD ×10); DGAC repairs failed states
+(methods with a repair mode) → D_repair; advantages Â (Eq. advantage) on D_succ ∪ D_repair; the policy
+is re-extracted from the human-pretrained initialization — CFGRL/RECAP with I = 1[Â > ε70], or AWR.
+
+Each step leaves its artifact under ``out`` (``progress.json``), so a crashed iteration resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from dgacrl import keys
+from dgacrl.data.windows import EpisodeWindows, LabeledWindows
+from dgacrl.improve.methods import Method
+from dgacrl.improve.rollouts import make_actor, record
+from dgacrl.train.bundle import load_bundle, save_bundle
+from dgacrl.train.module import LossWeights
+
+
+class Progress:
+    """Finished steps of one iteration (``out/progress.json``, atomic)."""
+
+    def __init__(self, out: Path):
+        self.path = out / "progress.json"
+        self.state = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    def get(self, step: str):
+        return self.state.get(step)
+
+    def mark(self, step: str, value) -> None:
+        self.state[step] = value
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(self.state, indent=1))
+        os.replace(tmp, self.path)
+
+
+def collect_rollouts(cfg, models, info, store, k: int, seeds: list[int], guidance: float) -> dict:
+    """Roll out the current policy on training seeds; route episodes to D_succ / D_fail."""
+    from dgacrl.improve.loop import _env, _instruction
+
+    env = _env(cfg, info)
+    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=seeds[0],
+                       execute=cfg.execute)
+    episodes, stats = record(env, actor.act, actor.reset, seeds, f"rollout_iter{k}", desc=f"rollouts iter{k}")
+    env.close()
+    for td, meta in episodes:
+        store.add_episode(td, meta, save=False)
+    store.save()  # one commit: a crash before it leaves the store as it was
+    return {"successes": stats.successes, "episodes": stats.episodes, "invalid": stats.invalid}
+
+
+def finetune_dynamics_value(cfg, models, info, all_set: EpisodeWindows, out: Path, steps: int) -> None:
+    """Fine-tune f and V on all collected data (paper: TD loss ×10), in place."""
+    from dgacrl.improve.loop import _trainer_cfg
+    from dgacrl.train.fit import fit
+
+    if steps <= 0:
+        return
+    fit(models, all_set, LossWeights(policy=0.0, dynamics=1.0, value=1.0, td=10.0), steps, str(out),
+        _trainer_cfg(cfg), seed=cfg.seed)
+
+
+def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, store) -> tuple[dict, dict]:
+    """DGAC over the failed windows (every ``repair_stride``-th frame), D_succ windows as references.
+
+    Returns ``(relabels, stats)`` with ``relabels`` = {"index" [R] global window indices of ``all_set``,
+    "action_chunk" [R, H, 20], "repaired" [R], "value_gain" [R]}.
+    """
+    from dgacrl.data.experience import store_episode_ids
+    from dgacrl.dgac import DGACConfig, DGACTransform
+
+    succ_frames = all_set.ep_success[all_set.frame_episode]
+    step = torch.arange(len(all_set)) - all_set.ep_start[all_set.frame_episode]
+    failed = torch.nonzero(~succ_frames & (step % cfg.profile.repair_stride == 0)).squeeze(-1)
+    reference = torch.nonzero(succ_frames).squeeze(-1)
+    empty = {"index": failed[:0], "action_chunk": torch.zeros(0), "repaired": torch.zeros(0, dtype=torch.bool),
+             "value_gain": torch.zeros(0)}
+    if len(failed) == 0:
+        return empty, {"failed_states": 0, "recoverable": 0, "repaired": 0, "seconds": 0.0}
+    d = cfg.dgac
+    transform = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig(
+        n_candidates=d.n_candidates, top_k=d.top_k, delta_v=d.delta_v, delta_s=d.delta_s, selection=method.repair,
+        policy_steps=d.policy_steps, dynamics_steps=d.dynamics_steps, batch_size=d.batch_size, seed=cfg.seed))
+    transform.set_reference(all_set.__getitems__(reference))
+    t0 = time.perf_counter()
+    outs = [transform(all_set.__getitems__(chunk)) for chunk in failed.split(d.batch_size)]
+    seconds = time.perf_counter() - t0
+    td = torch.cat(outs)
+    # D_repair in the store: the relabeled windows, keyed by store episode id and frame
+    store.clear_repairs(save=False)
+    ids = store_episode_ids(all_set)
+    rep = td.select(keys.ACTION_CHUNK, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX, keys.SIMILARITY,
+                    keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN, keys.ORIGINAL_ACTION).clone()
+    rep[keys.EPISODE] = ids[td[keys.EPISODE]]
+    rep[keys.STEP] = td[keys.STEP]
+    store.add_repairs(rep)
+    stats = transform.stats()
+    stats["seconds"] = seconds
+    stats["failed_states"] = int(len(failed))
+    stats["corrections_per_s"] = len(failed) / seconds if seconds else float("nan")
+    relabels = {"index": failed, "action_chunk": td[keys.ACTION_CHUNK], "repaired": td[keys.REPAIRED],
+                "value_gain": td[keys.VALUE_GAIN]}
+    return relabels, {k: (float(v) if isinstance(v, float) else int(v)) for k, v in stats.items()}
+
+
+def extraction_labels(cfg, method: Method, models, all_set: EpisodeWindows, relabels: dict) -> dict:
+    """Advantages of every window of D_succ ∪ D_repair (or D_fail), and the method's labels.
+
+    Real windows: Â from the collected future (Eq. advantage). Repaired windows: the predicted value gain
+    of the selected candidate, V(ô*_{t+H-1}) − V(o_t).
+    """
+    from dgacrl.improve.advantage import awr_weights, improvement_indicator, window_advantages
+
+    adv = window_advantages(models["value"], all_set)
+    split = torch.where(all_set.ep_success[all_set.frame_episode], 0, 1)  # 0 success, 1 fail, 2 repaired
+    if len(relabels["index"]):
+        rep = relabels["repaired"]
+        idx = relabels["index"][rep]
+        adv[idx] = relabels["value_gain"][rep].to(adv.dtype)
+        split[idx] = 2
+    labels = {"advantage": adv, "split": split}
+    if method.extraction == "cfgrl":
+        ind, eps = improvement_indicator(adv, percentile=cfg.cfgrl.percentile)
+        labels.update(indicator=ind, epsilon=float(eps))
+    elif method.extraction == "awr":
+        labels.update(weight=awr_weights(adv, beta=cfg.awr.beta, max_weight=cfg.awr.max_weight))
+    return labels
+
+
+def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path, out: Path, seeds: list[int],
+                  guidance: float) -> dict:
+    from dgacrl.improve.loop import log, train_policy
+
+    out.mkdir(parents=True, exist_ok=True)
+    prog = Progress(out)
+    models, info = load_bundle(current)
+    window, vocab = info["window"], info["vocab"]
+
+    rollouts = prog.get("rollouts")
+    if rollouts is None:
+        rollouts = collect_rollouts(cfg, models, info, store, k, seeds, guidance)
+        prog.mark("rollouts", rollouts)
+    log(f"iter{k}: rollouts {rollouts['successes']}/{rollouts['episodes']} succeeded; store {store.counts()}")
+
+    all_eps = store.episodes("success", require=True) + store.episodes("fail")
+    all_set = EpisodeWindows(all_eps, replace(window, indicator=1), vocab)
+
+    fv = out / "fv.pt"
+    if not fv.is_file():
+        log(f"iter{k}: fine-tuning f, V on {all_set.num_episodes} episodes ({len(all_set)} windows), "
+            f"{cfg.profile.finetune_steps} steps (TD x10)")
+        finetune_dynamics_value(cfg, models, info, all_set, out / "finetune", cfg.profile.finetune_steps)
+        save_bundle(fv, models, info["config"], window, vocab, extra={"stage": f"iter{k}/fv"})
+    models, info = load_bundle(fv)
+
+    labels_path = out / "labels.pt"
+    if not labels_path.is_file():
+        relabels, dgac_stats = ({"index": torch.zeros(0, dtype=torch.long), "repaired": torch.zeros(0, dtype=torch.bool)},
+                                None)
+        if method.repair is not None:
+            log(f"iter{k}: DGAC ({method.repair}) on failed states")
+            relabels, dgac_stats = repair_failed_states(cfg, method, models, all_set, store)
+            log(f"iter{k}: DGAC {dgac_stats}")
+        labels = extraction_labels(cfg, method, models, all_set, relabels)
+        torch.save({"labels": labels, "relabels": relabels, "dgac": dgac_stats}, labels_path)
+    saved = torch.load(labels_path, weights_only=False)
+    labels, relabels, dgac_stats = saved["labels"], saved["relabels"], saved["dgac"]
+
+    N = len(all_set)
+    chunk = relabeled = None
+    if len(relabels["index"]):
+        chunk = torch.zeros(N, window.chunk, 20)
+        relabeled = torch.zeros(N, dtype=torch.bool)
+        chunk[relabels["index"]] = relabels["action_chunk"]
+        relabeled[relabels["index"]] = relabels["repaired"]
+    train_set = LabeledWindows(all_set, torch.arange(N), indicator=labels.get("indicator"),
+                               weight=labels.get("weight"), action_chunk=chunk, relabeled=relabeled)
+    log(f"iter{k}: policy extraction ({method.extraction}) on {N} windows, {cfg.profile.bc_steps} steps")
+    policy = train_policy(cfg, init, train_set, out / "policy", method.extraction, cfg.profile.bc_steps)
+    models["policy"].load_state_dict(policy.state_dict())
+    bundle = save_bundle(out / "models.pt", models, info["config"], window, vocab, extra={"stage": f"iter{k}"})
+    new_guidance = cfg.guidance if method.extraction == "cfgrl" else 1.0
+    summary = {"bundle": str(bundle), "guidance": new_guidance, "rollouts": rollouts,
+               "windows": N, "epsilon": labels.get("epsilon")}
+    if dgac_stats is not None:
+        summary["dgac"] = dgac_stats
+    return summary

@@ -1,0 +1,328 @@
+"""``dgacrl improve``: human-video pretraining → robot adaptation → BC → iterative self-improvement.
+
+Paper, Sec. "From Human-Video Pre-training to Robot Self-Improvement" and Fig. "pipeline":
+
+1. pretrain π, f, V on the human-video corpus (shared across methods/seeds through ``cache``);
+2. adapt f and V on autonomous robot exploration (instruction proposer → open-loop pre-contact → frozen
+   human policy post-contact; TD term ×10);
+3. initialize the task policy from the human-pretrained π on 25 successful expert demos (I = 1);
+4. for k = 1..K: roll out π (20 episodes) → D_succ / D_fail; fine-tune f, V on all data (TD ×10); repair
+   failed states with DGAC → D_repair; advantages on D_succ ∪ D_repair, I = 1[Â > ε70]; retrain π from the
+   same initialization with the advantage-conditioned (CFGRL) objective — or the method's alternative;
+5. evaluate every stage's policy on evaluation seeds (≥ ``EVAL_SEED_BASE``, disjoint from training).
+
+Every stage writes its artifacts under ``out`` and is skipped when they exist, so a crashed run resumes.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from dgacrl import keys
+from dgacrl.config import ImproveConfig
+from dgacrl.data.windows import EpisodeWindows, LabeledWindows
+from dgacrl.improve.methods import Method, get_method
+from dgacrl.improve.rollouts import EVAL_SEED_BASE, make_actor, record
+from dgacrl.train.bundle import load_bundle, save_bundle
+from dgacrl.train.module import LossWeights
+
+#: seed offsets of the training-time env resets (all < EVAL_SEED_BASE for seed < 9)
+DEMO_SEEDS, ROLLOUT_SEEDS, ADAPT_SEEDS = 0, 20_000, 60_000
+SEED_STRIDE = 100_000
+
+
+def log(msg: str) -> None:
+    print(f"[improve] {msg}", flush=True)
+
+
+class Stages:
+    """Completed stages of a run (``out/stages.json``, written atomically): name -> result dict."""
+
+    def __init__(self, out: Path, config: dict):
+        self.path = out / "stages.json"
+        self.state = json.loads(self.path.read_text()) if self.path.is_file() else {"config": config, "done": {}}
+        old = self.state["config"]
+        diff = [k for k in ("task", "robot", "method", "seed", "profile", "model") if old.get(k) != config.get(k)]
+        if diff:
+            raise ValueError(f"{out} holds a run with other settings ({', '.join(f'{k}={old.get(k)!r}' for k in diff)})"
+                             f"; use a new out= directory or the same configuration to resume it.")
+
+    def done(self, name: str) -> dict | None:
+        return self.state["done"].get(name)
+
+    def finish(self, name: str, result: dict) -> dict:
+        self.state["done"][name] = result
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(self.state, indent=1))
+        os.replace(tmp, self.path)
+        return result
+
+
+def _trainer_cfg(cfg: ImproveConfig):
+    return replace(cfg.trainer, batch_size=cfg.profile.batch_size)
+
+
+def _fingerprint(cfg: ImproveConfig, info: dict) -> dict:
+    mc = info["config"]
+    return {"task": cfg.task, "robot": cfg.robot, "history": mc.shapes.history, "chunk": mc.shapes.chunk,
+            "token_dim": mc.shapes.token_dim, "max_tokens": mc.shapes.max_tokens, "n_points": mc.shapes.n_points}
+
+
+def _cache_key(*parts) -> str:
+    import hashlib
+
+    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+# --- stage 1: human videos + pretraining ------------------------------------------------------------
+def stage_pretrain(cfg: ImproveConfig) -> Path:
+    """The human-pretrained bundle: ``cfg.pretrained``, or recorded + pretrained into the cache."""
+    from dgacrl.config import PretrainConfig, PretrainMetricsSchema, RecordHumanConfig, TrainerSchema
+    from dgacrl.experts.human_recorder import record_corpus
+    from dgacrl.train.pretrain import run_pretrain
+
+    if cfg.pretrained:
+        return Path(cfg.pretrained)
+    p = cfg.profile
+    key = _cache_key("pretrain", p.human_episodes, p.pretrain_steps, p.batch_size, cfg.model)
+    root = Path(cfg.cache) / f"pretrain_{key}"
+    bundle = root / "models.pt"
+    if bundle.is_file():
+        log(f"human-pretrained models from the cache: {bundle}")
+        return bundle
+    log(f"recording {p.human_episodes} human-video episodes (floating hand) -> {root / 'human'}")
+    record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=p.human_episodes, seed=0))
+    log(f"pretraining pi, f, V for {p.pretrain_steps} steps")
+    run_pretrain(PretrainConfig(
+        data=str(root / "human"), out=str(root), seed=0, val_fraction=0.1, model=cfg.model,
+        trainer=TrainerSchema(max_steps=p.pretrain_steps, batch_size=p.batch_size, threads=cfg.threads,
+                              val_every=max(p.pretrain_steps // 2, 1), checkpoint_every=max(p.pretrain_steps // 4, 1)),
+        metrics=PretrainMetricsSchema(dynamics_windows=256, policy_episodes=0)))
+    return bundle
+
+
+# --- stage 2: autonomous robot adaptation -----------------------------------------------------------
+def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
+    from dgacrl.improve.adaptation import adapt_models, collect_adaptation_episodes
+
+    p = cfg.profile
+    if p.adapt_episodes == 0 or p.adapt_steps == 0:
+        return pretrained
+    key = _cache_key("adapt", str(pretrained), os.path.getmtime(pretrained), cfg.robot, p.adapt_episodes,
+                     p.adapt_steps, p.batch_size)
+    root = Path(cfg.cache) / f"adapt_{cfg.robot}_{key}"
+    bundle = root / "models.pt"
+    if bundle.is_file():
+        log(f"adapted models from the cache: {bundle}")
+        return bundle
+    models, info = load_bundle(pretrained)
+    log(f"robot adaptation: {p.adapt_episodes} autonomous episodes on {cfg.robot} (proposer + pre-contact + frozen pi)")
+    episodes = collect_adaptation_episodes(models, info, p.adapt_episodes, embodiment=cfg.robot, seed=ADAPT_SEEDS,
+                                           out_dir=root / "episodes")
+    n_succ = sum(bool(m["success"]) for _, m in episodes)
+    log(f"adaptation episodes: {n_succ}/{len(episodes)} succeeded; adapting f, V for {p.adapt_steps} steps (TD x10)")
+    adapt_models(models, episodes, info, p.adapt_steps, batch_size=p.batch_size, td_weight=10.0, out=root,
+                 seed=cfg.seed)
+    save_bundle(bundle, models, info["config"], info["window"], info["vocab"],
+                extra={"stage": "adapt", "episodes": len(episodes), "successes": n_succ})
+    return bundle
+
+
+# --- helpers of the task stages ----------------------------------------------------------------------
+def _env(cfg: ImproveConfig, info: dict):
+    from dgacrl.envs import make_env
+
+    return make_env(cfg.task, cfg.robot, obs={"history": info["window"].history,
+                                              "n_points": info["config"].shapes.n_points})
+
+
+def _instruction(cfg: ImproveConfig) -> str:
+    from dgacrl.envs.registry import TASKS
+
+    return TASKS[cfg.task][0]().instruction
+
+
+def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed: int, guidance: float,
+                    desc: str) -> dict:
+    """Success of the policy on evaluation seeds ``first_seed, ...`` (≥ EVAL_SEED_BASE)."""
+    if first_seed < EVAL_SEED_BASE:
+        raise ValueError(f"evaluation seed {first_seed} overlaps the training seeds (< {EVAL_SEED_BASE}).")
+    env = _env(cfg, info)
+    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=first_seed,
+                       execute=cfg.execute)
+    _, stats = record(env, actor.act, actor.reset, list(range(first_seed, first_seed + episodes)), "eval", desc=desc)
+    env.close()
+    lo, hi = stats.ci95
+    return {"success_rate": stats.success_rate, "successes": stats.successes, "episodes": stats.episodes,
+            "ci95": [lo, hi], "invalid": stats.invalid}
+
+
+def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective: str, steps: int):
+    """Policy extraction from the human-pretrained initialization (paper: same init every iteration)."""
+    from dgacrl.objectives import FlowBCLoss
+    from dgacrl.train.fit import fit
+
+    models, info = load_bundle(init)
+    policy = models["policy"]
+    if objective == "cfgrl":
+        loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)
+    elif objective == "awr":
+        loss = FlowBCLoss(policy, weight_key=keys.SAMPLE_WEIGHT)
+    else:
+        loss = None
+    policy.train()
+    fit(models, train_set, LossWeights(policy=1.0, dynamics=0.0, value=0.0), steps, str(out), _trainer_cfg(cfg),
+        policy_objective=loss, seed=cfg.seed)
+    return models["policy"]
+
+
+def _with_policy(bundle: Path, policy, out: Path, extra: dict) -> Path:
+    models, info = load_bundle(bundle)
+    models["policy"].load_state_dict(policy.state_dict())
+    return save_bundle(out, models, info["config"], info["window"], info["vocab"], extra=extra)
+
+
+# --- the run -------------------------------------------------------------------------------------------
+def run_improve(cfg: ImproveConfig) -> dict:
+    from dgacrl.data.experience import ExperienceStore
+    from dgacrl.experts import make_expert
+
+    cfg.validate()
+    torch.set_num_threads(cfg.threads)
+    method = get_method(cfg.method)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
+              "profile": asdict(cfg.profile), "model": cfg.model}
+    stages = Stages(out, json.loads(json.dumps(config, default=str)))
+    p, t_start = cfg.profile, time.perf_counter()
+    base_seed = cfg.seed * SEED_STRIDE
+    timings: dict[str, float] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        result = fn()
+        timings[name] = time.perf_counter() - t0
+        return result
+
+    pretrained = timed("pretrain", lambda: stage_pretrain(cfg))
+    adapted = timed("adapt", lambda: stage_adapt(cfg, pretrained))
+    models, info = load_bundle(adapted)
+    store = ExperienceStore.open(out / "store", _fingerprint(cfg, info), create=True)
+
+    # --- 25 successful expert demos (teleoperation surrogate) -> D_succ, I = 1 -------------------------
+    if not stages.done("demos"):
+        env = _env(cfg, info)
+        expert = make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS)
+        demos, seed = [], base_seed + DEMO_SEEDS
+        while len(demos) < p.demos:
+            need = p.demos - len(demos)
+            eps, _ = record(env, expert.act, expert.reset, list(range(seed, seed + need)), "demo", keep="success")
+            demos += eps
+            seed += need
+            if seed - base_seed > 20 * p.demos:
+                raise RuntimeError(f"the expert succeeded only {len(demos)} times in {seed - base_seed} tries; "
+                                   f"lower profile.demo_noise={p.demo_noise}.")
+        env.close()
+        for td, meta in demos:
+            store.add_episode(td, meta, save=False)
+        store.save()
+        stages.finish("demos", {"episodes": len(demos)})
+    log(f"store: {store.counts()}")
+
+    window = info["window"]
+    vocab = info["vocab"]
+
+    # --- policy initialization: BC on the demos from the human-pretrained policy, I = 1 ---------------
+    bc_bundle = out / "bc" / "models.pt"
+    if not stages.done("bc"):
+        demo_set = EpisodeWindows(store.episodes("success", sources="demo", require=True),
+                                  replace(window, indicator=1), vocab)
+        log(f"BC initialization on {demo_set.num_episodes} demos ({len(demo_set)} windows), {p.bc_steps} steps")
+        policy = timed("bc", lambda: train_policy(cfg, pretrained, demo_set, out / "bc", "bc", p.bc_steps))
+        _with_policy(adapted, policy, bc_bundle, {"stage": "bc"})
+        models, info = load_bundle(bc_bundle)
+        ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, 1.0, "eval bc")
+        stages.finish("bc", {**ev, "bundle": str(bc_bundle)})
+        log(f"BC policy: success {ev['successes']}/{ev['episodes']}")
+    current = bc_bundle
+    guidance = 1.0
+
+    if method.loop:
+        from dgacrl.improve.iteration import run_iteration
+
+        for k in range(1, p.iterations + 1):
+            name = f"iter{k}"
+            done = stages.done(name)
+            if done:
+                current, guidance = Path(done["bundle"]), done["guidance"]
+                continue
+            t0 = time.perf_counter()
+            result = run_iteration(cfg, method, k, store, current, pretrained, out / name,
+                                   seeds=list(range(base_seed + ROLLOUT_SEEDS + 1000 * k,
+                                                    base_seed + ROLLOUT_SEEDS + 1000 * k + p.rollouts_per_iter)),
+                                   guidance=guidance)
+            models, info = load_bundle(result["bundle"])
+            guidance = result["guidance"]
+            ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, guidance, f"eval {name}")
+            timings[name] = time.perf_counter() - t0
+            stages.finish(name, {**ev, **result})
+            current = Path(result["bundle"])
+            log(f"{name}: rollouts {result['rollouts']['successes']}/{result['rollouts']['episodes']} succeeded; "
+                f"policy now {ev['successes']}/{ev['episodes']}")
+
+    # --- final evaluation ------------------------------------------------------------------------------
+    if not stages.done("final"):
+        models, info = load_bundle(current)
+        ev = evaluate_policy(cfg, models, info, p.eval_episodes, cfg.eval_seed, guidance, "final eval")
+        stages.finish("final", {**ev, "bundle": str(current), "guidance": guidance})
+    final = stages.done("final")
+    save_bundle(out / "final_policy.pt", *_reload(current), extra={"stage": "final", "guidance": guidance,
+                                                                   "method": cfg.method, "seed": cfg.seed})
+    store.close()
+    results = build_results(cfg, stages, final)
+    results["seconds"] = {**timings, "total": time.perf_counter() - t_start}
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    from dgacrl.eval.report import write_report
+
+    write_report(out, results)
+    lo, hi = final["ci95"]
+    log(f"done: BC {results['stages']['bc']['success_rate']:.0%} -> final {final['success_rate']:.0%} "
+        f"(95% CI {lo:.0%}-{hi:.0%}, {final['episodes']} eval episodes); {out / 'results.json'}")
+    return results
+
+
+def _reload(bundle: Path):
+    models, info = load_bundle(bundle)
+    return models, info["config"], info["window"], info["vocab"]
+
+
+def build_results(cfg: ImproveConfig, stages: Stages, final: dict) -> dict:
+    """``results.json`` (schema in the issue / docs/improvement.md)."""
+    st = {}
+    for name in ["bc"] + [f"iter{k}" for k in range(1, cfg.profile.iterations + 1)]:
+        d = stages.done(name)
+        if d:
+            st[name] = {"success_rate": d["success_rate"], "successes": d["successes"], "episodes": d["episodes"]}
+            if "rollouts" in d:
+                st[name]["rollouts"] = d["rollouts"]
+    results = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
+               "profile": cfg.profile.name, "eval_episodes": final["episodes"], "stages": st,
+               "final": {"success_rate": final["success_rate"], "ci95": final["ci95"],
+                         "successes": final["successes"], "first_eval_seed": cfg.eval_seed,
+                         "guidance": final.get("guidance", 1.0)}}
+    dg = [stages.done(f"iter{k}").get("dgac") for k in range(1, cfg.profile.iterations + 1)
+          if stages.done(f"iter{k}") and stages.done(f"iter{k}").get("dgac")]
+    if dg:
+        tot = {k: sum(d[k] for d in dg) for k in ("failed_states", "recoverable", "repaired")}
+        secs = sum(d["seconds"] for d in dg)
+        results["dgac"] = {**tot, "corrections_per_s": tot["failed_states"] / secs if secs else float("nan"),
+                           "per_iteration": dg}
+    return results

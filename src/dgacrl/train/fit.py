@@ -1,0 +1,47 @@
+"""Training any subset of π, f, V on a window dataset with the shared Lightning Trainer settings."""
+
+from __future__ import annotations
+
+import os
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from torch import nn
+
+from dgacrl.data.datamodule import WindowDataModule
+from dgacrl.train.module import JointModule, LossWeights, OptimConfig
+
+
+def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L.Trainer:
+    """The Lightning Trainer of every dgacrl training stage (CPU, progress bar, CSV + TensorBoard logs,
+    a ``last.ckpt`` every ``checkpoint_every`` steps)."""
+    ckpt = ModelCheckpoint(dirpath=os.path.join(out, "checkpoints"), save_last=True, save_top_k=0,
+                           every_n_train_steps=cfg.checkpoint_every)
+    loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
+               TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
+    return L.Trainer(
+        accelerator="auto", devices=1, max_steps=max_steps, logger=loggers, callbacks=[ckpt, *callbacks],
+        log_every_n_steps=cfg.log_every, val_check_interval=cfg.val_every if val else None,
+        check_val_every_n_epoch=None, limit_val_batches=1.0 if val else 0, gradient_clip_val=cfg.grad_clip,
+        enable_model_summary=False, num_sanity_val_steps=0,
+    )
+
+
+
+def fit(models: nn.ModuleDict, train_set, weights: LossWeights, steps: int, out: str, trainer_cfg,
+        val_set=None, policy_objective: nn.Module | None = None, seed: int = 0, resume: bool = True) -> JointModule:
+    """Train ``models`` in place for ``steps`` (AdamW, paper lr) with ``weights`` selecting the terms;
+    checkpoints and logs under ``out``; resumes from ``out/checkpoints/last.ckpt`` when ``resume``."""
+    L.seed_everything(seed, verbose=False)
+    module = JointModule(models["policy"], models["dynamics"], models["value"], weights,
+                         OptimConfig(trainer_cfg.lr, trainer_cfg.weight_decay, trainer_cfg.grad_clip),
+                         policy_objective=policy_objective)
+    dm = WindowDataModule(train_set, val_set, batch_size=trainer_cfg.batch_size, seed=seed)
+    trainer = make_trainer(out, trainer_cfg, [], steps, val=val_set is not None)
+    last = os.path.join(out, "checkpoints", "last.ckpt")
+    trainer.fit(module, datamodule=dm, ckpt_path=last if resume and os.path.isfile(last) else None)
+    for m in models.values():
+        m.eval()
+    return module

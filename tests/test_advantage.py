@@ -1,0 +1,242 @@
+"""Eq. advantage, the improvement indicator, AWR weights, and the CFGRL / AWR policy-extraction losses."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from dgacrl import keys
+from dgacrl.data.windows import EpisodeWindows, WindowConfig
+from dgacrl.improve.advantage import (
+    advantage_table,
+    awr_weights,
+    chunk_advantage,
+    frame_values,
+    improvement_indicator,
+    repair_advantages,
+    window_advantages,
+)
+from dgacrl.models.policy import NULL_INDICATOR
+from dgacrl.objectives import AWRLoss, CFGRLLoss, FlowBCLoss
+from tests.experience_helpers import synthetic_episode
+from tests.model_helpers import tiny_models
+
+torch.set_num_threads(1)
+
+
+# --- pure math -----------------------------------------------------------------------------------------
+def test_chunk_advantage_identities():
+    v_t, v_tH = torch.tensor([0.1, 0.5, -0.3]), torch.tensor([0.4, 0.2, float("nan")])
+    zero = torch.zeros(3)
+    # no reward, no termination: A = V(o_{t+H}) - V(o_t)
+    torch.testing.assert_close(chunk_advantage(zero[:2], v_t[:2], v_tH[:2], torch.zeros(2, dtype=torch.bool)),
+                               v_tH[:2] - v_t[:2])
+    # termination inside the chunk: the bootstrap is 0 (even when it is undefined)
+    done = torch.tensor([False, True, True])
+    r = torch.tensor([0.0, 1.0, -1.0])
+    torch.testing.assert_close(chunk_advantage(r, v_t, v_tH, done), torch.tensor([0.3, 0.5, -0.7]))
+
+
+@pytest.mark.parametrize("n", [10, 100, 1000])
+def test_indicator_is_30_percent_ones_on_distinct_values(n):
+    adv = torch.randperm(n).float() / n - 0.3
+    I, eps = improvement_indicator(adv)
+    assert I.dtype == torch.long and int(I.sum()) == 3 * n // 10
+    assert torch.equal(I.bool(), adv > eps)
+    ordered = adv.sort().values
+    assert ordered[n - 3 * n // 10 - 1] <= eps < ordered[n - 3 * n // 10]
+    assert int(improvement_indicator(adv, percentile=50.0)[0].sum()) == n // 2
+
+
+def test_indicator_errors():
+    with pytest.raises(ValueError, match="percentile must be in"):
+        improvement_indicator(torch.zeros(3), 170.0)
+    with pytest.raises(ValueError, match="at least one advantage"):
+        improvement_indicator(torch.zeros(0))
+    with pytest.raises(ValueError, match="NaN"):
+        improvement_indicator(torch.tensor([0.0, float("nan")]))
+
+
+def test_awr_weights_monotone_and_clipped():
+    adv = torch.linspace(-5, 50, 200)
+    w = awr_weights(adv, beta=0.5, max_weight=20.0)
+    assert torch.isfinite(w).all() and (w.diff() >= 0).all() and float(w.max()) == pytest.approx(20.0)
+    below = torch.exp(adv / 0.5) < 20.0
+    torch.testing.assert_close(w[below], torch.exp(adv[below] / 0.5))
+    assert (w[~below] == 20.0).all()
+    assert awr_weights(torch.zeros(2)).tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="beta > 0"):
+        awr_weights(adv, beta=0.0)
+
+
+def test_repair_advantages_use_the_predicted_gain():
+    td = TensorDict({keys.REPAIRED: torch.tensor([True, False, True]),
+                     keys.VALUE_GAIN: torch.tensor([0.4, 9.0, -0.1])}, batch_size=[3])
+    real = torch.tensor([-0.5, -0.6, -0.7])
+    torch.testing.assert_close(repair_advantages(td, real), torch.tensor([0.4, -0.6, -0.1]))
+    with pytest.raises(ValueError, match="1 windows are not repaired"):
+        repair_advantages(td)
+    torch.testing.assert_close(repair_advantages(td[[0, 2]]), torch.tensor([0.4, -0.1]))
+
+
+# --- on windows -----------------------------------------------------------------------------------------
+class StubValue(nn.Module):
+    """V(o_t) = wrist_state[0]; counts the frames it evaluates."""
+
+    def __init__(self):
+        super().__init__()
+        self.evaluated = []
+
+    def forward(self, td):
+        self.evaluated.append(len(td))
+        return td[keys.WRIST][:, 0]
+
+
+def _tiny_dataset(chunk=2):
+    """A success (T=5, V = .1 .2 .3 .4 1.0, r_T = +1) and a failure (T=4, V = 0 -.1 -.5 -1, r_T = -1)."""
+    succ = synthetic_episode(5, True, 0, wrist0=[0.1, 0.2, 0.3, 0.4, 1.0])
+    fail = synthetic_episode(4, False, 1, wrist0=[0.0, -0.1, -0.5, -1.0], source="rollout_iter1")
+    return EpisodeWindows([succ, fail], WindowConfig(history=2, chunk=chunk))
+
+
+# Hand-computed (H = 2): A_t = sum(reward[t+1..min(t+2, T)]) + [t+2 < T] V(o_{t+2}) - (V(o_t) - reward[t])
+EXPECTED_H2 = [0.3 - 0.1, 0.4 - 0.2, 1 - 0.3, 1 - 0.4, 0 - (1.0 - 1.0),   # success, T = 4
+               -0.5 - 0.0, -1 + 0.1, -1 + 0.5, 0 - (-1.0 + 1.0)]          # failure, T = 3
+
+
+def test_window_advantages_hand_computed():
+    ds, value = _tiny_dataset(), StubValue()
+    torch.testing.assert_close(window_advantages(value, ds), torch.tensor(EXPECTED_H2))
+    assert sum(value.evaluated) == 9  # every frame once
+    value.evaluated.clear()
+    A = window_advantages(value, ds, indices=torch.tensor([6, 0]), batch_size=1)
+    torch.testing.assert_close(A, torch.tensor([EXPECTED_H2[6], EXPECTED_H2[0]]))
+    assert value.evaluated == [1, 1, 1]  # frames 0, 2 and 6 (6 ends within its chunk: no bootstrap frame)
+    # H = 1: one-step TD errors, and reward sums never cross into the next episode
+    A1 = window_advantages(value, _tiny_dataset(chunk=1))
+    torch.testing.assert_close(A1, torch.tensor([0.1, 0.1, 0.1, 0.6, 0.0, -0.1, -0.4, -0.5, 0.0]))
+
+
+def test_window_advantages_with_the_value_model():
+    models, _ = tiny_models()
+    eps = [synthetic_episode(9, True, 0), synthetic_episode(7, False, 1)]
+    ds = EpisodeWindows(eps, WindowConfig(history=4, chunk=5))
+    models.value.train()
+    A = window_advantages(models.value, ds, batch_size=4)
+    assert models.value.training  # the mode is restored
+    V = frame_values(models.value, ds, torch.arange(len(ds)))
+    torch.testing.assert_close(A[:3], V[5:8] - V[:3])  # t + H < T: V(o_{t+5}) - V(o_t)
+    last = ds.ep_start + ds.ep_len - 1
+    torch.testing.assert_close(A[last], -(V[last] - ds.frames[keys.REWARD][last]))
+
+
+def test_advantage_table_splits_and_threshold():
+    ds = _tiny_dataset()
+    succ = EpisodeWindows([(td, {**m, keys.EPISODE: 0}) for td, m in [synthetic_episode(
+        5, True, 0, wrist0=[0.1, 0.2, 0.3, 0.4, 1.0])]], ds.cfg)
+    fail = EpisodeWindows([(td, {**m, keys.EPISODE: 1}) for td, m in [synthetic_episode(
+        4, False, 1, wrist0=[0.0, -0.1, -0.5, -1.0])]], ds.cfg)
+    repairs = TensorDict({keys.EPISODE: torch.tensor([1, 1]), keys.STEP: torch.tensor([0, 2]),
+                          keys.REPAIRED: torch.tensor([True, False]),
+                          keys.VALUE_GAIN: torch.tensor([0.35, 7.0])}, batch_size=[2])
+    table, eps = advantage_table(StubValue(), succ, fail, repairs)
+    assert table[keys.SPLIT].tolist() == [0] * 5 + [1] * 4 + [2]
+    torch.testing.assert_close(table[keys.ADVANTAGE], torch.tensor(EXPECTED_H2 + [0.35]))
+    assert table[keys.REPAIRED].tolist() == [False] * 5 + [True, False, False, False] + [True]
+    assert table[keys.EPISODE].tolist() == [0] * 5 + [1] * 4 + [1]
+    assert table[keys.STEP].tolist() == [0, 1, 2, 3, 4, 0, 1, 2, 3, 0]
+    used = torch.ones(10, dtype=torch.bool)
+    used[5] = False  # the failed window that was repaired is replaced by its repair
+    assert eps == pytest.approx(improvement_indicator(table[keys.ADVANTAGE][used])[1])
+    assert torch.equal(table[keys.INDICATOR], (table[keys.ADVANTAGE] > eps).long())
+    # RECAP: no repair, D_succ ∪ D_fail
+    table, eps_recap = advantage_table(StubValue(), succ, fail)
+    assert len(table) == 9 and eps_recap == pytest.approx(improvement_indicator(torch.tensor(EXPECTED_H2))[1])
+
+
+# --- policy extraction losses ------------------------------------------------------------------------------
+class RecordingPolicy(nn.Module):
+    """Stands in for FlowPolicy: records the indicator and weight its loss receives."""
+
+    def __init__(self):
+        super().__init__()
+        self.p = nn.Parameter(torch.zeros(()))
+        self.seen = []
+
+    def loss(self, td, weight=None):
+        self.seen.append((td[keys.INDICATOR].clone(), weight))
+        return {"loss_policy": self.p * 0}
+
+
+def test_cfgrl_drops_the_indicator_at_the_configured_rate():
+    torch.manual_seed(0)
+    B = 20_000
+    ind = torch.randint(0, 2, (B,))
+    policy = RecordingPolicy()
+    loss = CFGRLLoss(policy, p_uncond=0.2)
+    assert loss.p_uncond == 0.2
+    loss(TensorDict({keys.INDICATOR: ind}, batch_size=[B]))
+    got, weight = policy.seen[-1]
+    dropped = got == NULL_INDICATOR
+    assert weight is None and abs(float(dropped.float().mean()) - 0.2) < 0.01
+    assert torch.equal(got[~dropped], ind[~dropped])
+    assert abs(float(ind[dropped].float().mean()) - float(ind.float().mean())) < 0.03  # independent of I
+    CFGRLLoss(policy, p_uncond=0.0)(TensorDict({keys.INDICATOR: ind}, batch_size=[B]))
+    assert torch.equal(policy.seen[-1][0], ind)
+    assert CFGRLLoss(policy).p_uncond == 0.1
+    with pytest.raises(KeyError, match="improvement_indicator"):
+        CFGRLLoss(policy)(TensorDict({}, batch_size=[B]))
+
+
+def test_cfgrl_loss_is_flow_bc_with_dropout():
+    models, td = tiny_models()
+    td = td.clone()
+    td[keys.INDICATOR] = torch.tensor([0, 1] * 4)
+    torch.manual_seed(1)
+    out = CFGRLLoss(models.policy, p_uncond=0.5)(td)
+    torch.manual_seed(1)
+    ref = FlowBCLoss(models.policy, indicator_dropout=0.5)(td)
+    assert torch.equal(out["loss_policy"], ref["loss_policy"]) and out["loss_policy"].requires_grad
+
+
+def test_awr_loss_equals_the_weighted_flow_loss():
+    models, td = tiny_models()
+    td = td.clone()
+    td[keys.ADVANTAGE] = torch.linspace(-2.0, 3.0, 8)
+    loss = AWRLoss(models.policy, beta=0.5, max_weight=5.0)
+    torch.manual_seed(2)
+    out = loss(td)
+    w = awr_weights(td[keys.ADVANTAGE], 0.5, 5.0)
+    ref_td = td.clone()
+    ref_td[keys.INDICATOR] = torch.ones(8, dtype=torch.long)  # AWR trains with the demo indicator
+    torch.manual_seed(2)
+    ref = models.policy.loss(ref_td, weight=w)["loss_policy"]
+    torch.testing.assert_close(out["loss_policy"], ref)
+    assert set(out.keys()) == set(loss.out_keys)
+    assert float(out["awr_weight_mean"]) == pytest.approx(float(w.mean())) and not out["awr_weight_mean"].requires_grad
+    # A = 0 and indicator kept: exactly flow BC
+    td[keys.ADVANTAGE] = torch.zeros(8)
+    torch.manual_seed(3)
+    a = AWRLoss(models.policy, indicator=None)(td)["loss_policy"]
+    torch.manual_seed(3)
+    assert torch.equal(a, FlowBCLoss(models.policy)(td)["loss_policy"])
+    # renamed advantage key, and a clear error without one
+    loss.set_keys(advantage="adv_hat")
+    td["adv_hat"] = td.pop(keys.ADVANTAGE)
+    assert torch.isfinite(loss(td)["loss_policy"])
+    with pytest.raises(KeyError, match="adv_hat"):
+        loss(td.exclude("adv_hat"))
+    with pytest.raises(ValueError, match="beta > 0"):
+        AWRLoss(models.policy, beta=-1.0)
+
+
+def test_awr_weights_reach_the_policy():
+    policy = RecordingPolicy()
+    adv = torch.tensor([-1.0, 0.0, 10.0])
+    AWRLoss(policy, beta=1.0, max_weight=20.0)(TensorDict({keys.ADVANTAGE: adv, keys.INDICATOR: torch.zeros(
+        3, dtype=torch.long)}, batch_size=[3]))
+    ind, w = policy.seen[-1]
+    assert ind.tolist() == [1, 1, 1]
+    torch.testing.assert_close(w, torch.tensor([torch.e ** -1, 1.0, 20.0]))

@@ -1,0 +1,86 @@
+"""Success table of finished ``dgacrl improve`` runs, like the paper's Tables 1–2.
+
+    python tools/make_table.py RUN_DIR [RUN_DIR ...] [--eval-seed S] [--out table.md]
+
+Runs are grouped by (method, task/robot); each cell pools the final evaluations of its seeds
+(successes / episodes, with a 95% Wilson interval) and lists the per-seed rates. With ``--eval-seed``
+the ``eval_S.json`` of each run (``dgacrl eval``) is used instead of results.json's final block. Also
+accepts Hydra multirun directories (every sub-directory with a results.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+from dgacrl.eval.stats import wilson_interval
+from dgacrl.improve.methods import METHODS
+
+
+def find_runs(paths: list[str]) -> list[Path]:
+    runs = []
+    for p in map(Path, paths):
+        if (p / "results.json").is_file():
+            runs.append(p)
+        else:
+            runs += sorted(r.parent for r in p.rglob("results.json"))
+    if not runs:
+        raise SystemExit(f"make_table: no results.json under {paths}.")
+    return runs
+
+
+def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
+    cells: dict = defaultdict(lambda: {"successes": 0, "episodes": 0, "per_seed": {}, "bc": []})
+    for run in runs:
+        res = json.loads((run / "results.json").read_text())
+        if eval_seed is not None:
+            ev = json.loads((run / f"eval_{eval_seed}.json").read_text())
+            succ, n = int(round(ev["success_rate"] * ev["episodes"])), ev["episodes"]
+        else:
+            succ, n = res["final"]["successes"], res["eval_episodes"]
+        cell = cells[(res["method"], f"{res['task']}/{res['robot']}")]
+        cell["successes"] += succ
+        cell["episodes"] += n
+        cell["per_seed"][res["seed"]] = succ / n
+        cell["bc"].append(res["stages"]["bc"]["success_rate"])
+    return cells
+
+
+def render(cells: dict) -> str:
+    tasks = sorted({t for _, t in cells})
+    methods = [m for m in METHODS if any((m, t) in cells for t in tasks)]
+    head = "| method | " + " | ".join(tasks) + " |"
+    lines = [head, "|" + "---|" * (len(tasks) + 1)]
+    for m in methods:
+        row = [f"{m}"]
+        for t in tasks:
+            c = cells.get((m, t))
+            if c is None:
+                row.append("—")
+                continue
+            lo, hi = wilson_interval(c["successes"], c["episodes"])
+            seeds = ", ".join(f"{100 * v:.0f}" for _, v in sorted(c["per_seed"].items()))
+            row.append(f"{100 * c['successes'] / c['episodes']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] "
+                       f"({c['successes']}/{c['episodes']}; seeds: {seeds})")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--eval-seed", type=int, default=None)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    table = render(collect(find_runs(args.runs), args.eval_seed))
+    print(table)
+    if args.out:
+        Path(args.out).write_text(table + "\n")
+    return table
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)
