@@ -6,7 +6,11 @@ import torch
 
 from dgacrl import keys
 from dgacrl.data.episode import list_episodes, load_episode, validate_tensordict
-from dgacrl.improve.adaptation import adapt_models, check_vocabulary, collect_adaptation_episodes
+from dgacrl.improve.adaptation import (
+    adapt_models,
+    check_vocabulary,
+    collect_adaptation_episodes,
+)
 from dgacrl.improve.precontact import AdaptationController, GripperFilter
 from dgacrl.improve.proposer import AffordanceProposer, NoProposalError, scene_objects
 
@@ -21,7 +25,12 @@ def bundle(tmp_path_factory):
     from dgacrl.models.config import load_model_config
     from dgacrl.models.language import InstructionVocab
     from dgacrl.train.bundle import load_bundle, save_bundle
-    from dgacrl.train.factory import build_models, fit_on_dataset, models_config, window_config
+    from dgacrl.train.factory import (
+        build_models,
+        fit_on_dataset,
+        models_config,
+        window_config,
+    )
     from tests.helpers import record_box_episodes
 
     root = tmp_path_factory.mktemp("adapt_bundle")
@@ -89,14 +98,17 @@ def test_open_loop_approach_reaches_contact_on_franka(franka_env):
         obs, _ = franka_env.reset(seed=seed)
         p = proposer.propose(franka_env, obs, np.random.default_rng(seed))
         ctl = AdaptationController(p.contact)  # no policy: stop after pre-contact
-        heights = []
+        top = max(o.top for o in scene_objects(obs))
+        travel_heights = []
         for _ in range(80):
             if ctl.pre_contact_done:
                 break
-            obs, _, term, trunc, info = franka_env.step(ctl.act(obs))
+            action = ctl.act(obs)
+            if ctl.phase != "descend":  # collision-avoiding: travel above every object
+                travel_heights.append(float(obs[keys.WRIST][2]))
+            obs, _, _, _, info = franka_env.step(action)
             assert not info[keys.INVALID]
-            heights.append(float(obs[keys.WRIST][2]))
-        assert ctl.pre_contact_done
+        assert ctl.pre_contact_done and min(travel_heights) > top + 0.05
         wrist = obs[keys.WRIST]
         assert np.linalg.norm(wrist[:3] - p.contact.position) < 0.012
         yaw = np.arctan2(wrist[4], wrist[3])
@@ -148,7 +160,7 @@ def test_adapt_models_trains_dynamics_and_value_not_policy(bundle, tmp_path):
     assert all(torch.equal(before["policy"][k], v) for k, v in models["policy"].state_dict().items())
     assert all(p.requires_grad for p in models["policy"].parameters())
     assert log_dir and (tmp_path / "run" / "logs").is_dir()
-    adapted, adapted_info = load_bundle(tmp_path / "run" / "models.pt")
+    _, adapted_info = load_bundle(tmp_path / "run" / "models.pt")
     assert adapted_info["extra"]["stage"] == "adapt" and adapted_info["extra"]["td_weight"] == 10.0
 
 

@@ -240,3 +240,37 @@ def test_awr_weights_reach_the_policy():
     ind, w = policy.seen[-1]
     assert ind.tolist() == [1, 1, 1]
     torch.testing.assert_close(w, torch.tensor([torch.e ** -1, 1.0, 20.0]))
+
+
+def test_store_to_cfgrl_update_end_to_end(tmp_path):
+    """D_succ, D_fail and D_repair from the store -> table -> I -> one CFGRL step on the extraction set."""
+    from dgacrl.data.experience import ExperienceStore, relabeled_windows
+
+    models, _ = tiny_models()
+    cfg = WindowConfig(history=4, chunk=5)
+    with ExperienceStore(tmp_path / "s", {"task": "box"}, capacity=100) as store:
+        for i, (T, ok) in enumerate([(9, True), (7, False), (8, True)]):
+            store.add_episode(*synthetic_episode(T, ok, i, "demo" if i == 0 else "rollout_iter1"))
+        succ = store.windows("success", cfg)
+        fail = store.windows("fail", cfg, vocab=succ.vocab)
+        gain = torch.tensor([0.5, 0.1])
+        store.add_repairs(TensorDict({
+            keys.EPISODE: torch.tensor([1, 1]), keys.STEP: torch.tensor([0, 1]),
+            keys.ACTION_CHUNK: torch.zeros(2, 5, 20), keys.ORIGINAL_ACTION: fail.__getitems__([0, 1])[keys.ACTION_CHUNK],
+            keys.REPAIRED: torch.tensor([True, True]), keys.RECOVERABLE: torch.tensor([True, True]),
+            keys.RETRIEVED_INDEX: torch.tensor([3, 4]), keys.SIMILARITY: torch.tensor([0.9, 0.8]),
+            keys.VALUE_GAP: torch.tensor([0.1, 0.2]), keys.PRED_VALUE: gain, keys.VALUE_GAIN: gain,
+        }, batch_size=[2]))
+        table, eps = advantage_table(models.value, succ, fail, store.repairs())
+        repaired = relabeled_windows(fail, store.repairs())
+    assert table[keys.SPLIT].bincount().tolist() == [17, 7, 2]
+    rows = table[table[keys.SPLIT] == 0]
+    batch = succ.__getitems__(torch.arange(len(succ)))
+    batch[keys.INDICATOR] = rows[keys.INDICATOR]
+    extra = repaired.select(*batch.keys(True, True))
+    extra[keys.INDICATOR] = table[keys.INDICATOR][table[keys.SPLIT] == 2]
+    batch = torch.cat([batch, extra])
+    assert torch.isfinite(table[keys.ADVANTAGE]).all() and 0 < int(batch[keys.INDICATOR].sum()) < len(batch)
+    loss = CFGRLLoss(models.policy)(batch)["loss_policy"]
+    loss.backward()
+    assert torch.isfinite(loss) and models.policy.indicator.weight.grad.abs().sum() > 0

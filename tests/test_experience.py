@@ -163,7 +163,7 @@ def test_fingerprint_mismatch(tmp_path):
 def test_failed_save_never_corrupts_the_saved_store(tmp_path, monkeypatch):
     root = tmp_path / "s"
     store = _store(root)
-    splits, eps = _fill(store)
+    _, eps = _fill(store)
     before = (root / "store.json").read_text()
 
     real_replace = os.replace
@@ -309,3 +309,18 @@ def test_relabeled_windows(tmp_path):
         assert td[keys.ACTION_MASK][:2].all()
         assert td[keys.REPAIRED].tolist() == [True, True, False] and td[keys.EPISODE].tolist() == [1, 1, 1]
         assert all(k in td.keys() for k in REPAIR_KEYS)
+
+
+def test_reopen_with_another_capacity(tmp_path):
+    root = tmp_path / "s"
+    with _store(root, capacity=20) as store:
+        _fill(store)  # 13 success frames
+        with pytest.raises(ExperienceStoreError, match="more than its capacity=20"):
+            store.add_episode(*synthetic_episode(8, True, 5))
+    with pytest.raises(ExperienceStoreError, match=r"D_success holds 13 entries, more than capacity=10"):
+        ExperienceStore.open(root, FP, capacity=10)
+    with ExperienceStore.open(root, FP, capacity=40) as store:
+        store.add_episode(*synthetic_episode(8, True, 5))
+        assert store.num_frames("success") == 21
+    with ExperienceStore.open(root, FP) as store:  # the grown capacity is kept
+        assert store.counts() == {"success": 3, "fail": 2, "repair": 0}

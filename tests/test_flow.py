@@ -114,7 +114,7 @@ def test_sample_tau() -> None:
     assert abs(float(u.var()) - 1 / 12) < 0.003  # uniform variance
     assert float(ln.var()) < 0.05  # logit-normal concentrates near 1/2 (var ~0.043)
     with pytest.raises(ValueError, match="unknown tau distribution"):
-        f.sample_tau(3, dist="beta")
+        f.sample_tau(3, dist="gamma")
 
 
 def test_cfg_velocity() -> None:
@@ -176,3 +176,10 @@ def test_flow_matching_loss() -> None:
     xh = x_hat.clone().requires_grad_(True)
     f.flow_matching_loss(xh, x).backward()
     assert torch.allclose(xh.grad, 2 * x_hat / x_hat.numel())
+
+
+def test_beta_tau_emphasizes_noisy_times():
+    """pi0's Beta(1.5, 1) schedule: tau in [0, 0.999], more mass near tau = 0 (noise) than uniform."""
+    tau = f.sample_tau(20000, dist="beta")
+    assert float(tau.min()) >= 0.0 and float(tau.max()) <= 0.999
+    assert float(tau.mean()) < 0.45 and float((tau < 0.1).float().mean()) > 0.12

@@ -85,7 +85,7 @@ def test_shapes_from_batch() -> None:
     (lambda: PolicyConfig(policy_history=16), r"policy_history=16 exceeds history H'=15.*set policy_history <= 15"),
     (lambda: DynamicsConfig(points_per_token=5), r"points_per_token=5 does not divide .*Lp=64; choose one of \["),
     (lambda: ValueConfig(gamma=1.5), r"gamma must be in \(0, 1\]"),
-    (lambda: PolicyConfig(tau_dist="beta"), r"tau_dist must be one of \('uniform', 'logit_normal'\)"),
+    (lambda: PolicyConfig(tau_dist="gamma"), r"tau_dist must be one of \('uniform', 'logit_normal', 'beta'\)"),
     (lambda: ModelsConfig.from_dict({"policy": {"widht": 64}}), r"unknown key\(s\) \['widht'\] in policy"),
     (lambda: ModelsConfig.from_dict({"value": {"shapes": {}}}), r"value.shapes is not allowed; set the data"),
     (lambda: ModelsConfig(shapes=DataShapes(chunk=8)), r"policy.shapes differs from shapes"),

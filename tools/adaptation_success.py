@@ -2,7 +2,7 @@
 optionally the adaptation of f and V on them.
 
     OMP_NUM_THREADS=1 python tools/adaptation_success.py BUNDLE [--episodes 20] [--embodiment franka]
-        [--seed 0] [--out DIR] [--adapt-steps 0] [--threads 1]
+        [--seed 0] [--out DIR] [--adapt-steps 0] [--adapt-out DIR] [--threads 1]
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="save the episodes here (resumable)")
     parser.add_argument("--adapt-steps", type=int, default=0)
+    parser.add_argument("--adapt-out", default="outputs/adapt", help="logs, checkpoints and models.pt of adapt")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"stats": {k: v for k, v in s.items() if k != "config"}, "ci95": [lo, hi]}
     if args.adapt_steps > 0:
         t0 = time.perf_counter()
-        _, log_dir = adapt_models(models, eps, info, steps=args.adapt_steps, out=(args.out or "outputs/adapt"))
+        _, log_dir = adapt_models(models, eps, info, steps=args.adapt_steps, out=args.adapt_out)
         result["adapt"] = {"steps": args.adapt_steps, "seconds": time.perf_counter() - t0, "log_dir": log_dir}
         print(f"adapted f and V for {args.adapt_steps} steps in {result['adapt']['seconds']:.0f} s; logs: {log_dir}")
     print(json.dumps(result["stats"]["per_task"]))

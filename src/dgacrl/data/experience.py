@@ -41,7 +41,12 @@ from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
 from dgacrl import keys
-from dgacrl.data.episode import SCHEMA, EpisodeFormatError, check_memmap_files, validate_tensordict
+from dgacrl.data.episode import (
+    SCHEMA,
+    EpisodeFormatError,
+    check_memmap_files,
+    validate_tensordict,
+)
 from dgacrl.data.windows import EpisodeWindows, WindowConfig
 
 SUCCESS, FAIL, REPAIR = "success", "fail", "repair"
@@ -75,7 +80,7 @@ class _FilledSlotsCheckpointer(TensorStorageCheckpointer):
         path.mkdir(exist_ok=True)
         n = len(storage)
         if n:
-            storage._storage[:n].memmap(str(path), num_threads=0)
+            storage._storage[:n].memmap(str(path), copy_existing=True, num_threads=0)
         self._write_metadata(path, {}, is_pytree=False, length=n)
 
     def loads(self, storage, path) -> None:
@@ -204,7 +209,7 @@ class ExperienceStore:
     # --- opening -------------------------------------------------------------------------------------
     @classmethod
     def open(cls, root, fingerprint: dict, create: bool = False, capacity: int | dict | None = None,
-             slice_len: int | None = None, **kwargs) -> "ExperienceStore":
+             slice_len: int | None = None, **kwargs) -> ExperienceStore:
         """Reopen the store at ``root`` (with everything committed before a crash). Raises
         ``FingerprintMismatch`` if it was written by another configuration, ``ExperienceStoreError`` naming
         the file if it is corrupt, ``FileNotFoundError`` if there is none (unless ``create``: then a new
@@ -256,7 +261,7 @@ class ExperienceStore:
 
     def _setup(self, root: Path, state: dict) -> None:
         self.root, self._state, self._dirty = root, state, set()
-        self._lock = open(root / ".lock", "a")
+        self._lock = open(root / ".lock", "a")  # noqa: SIM115 - held until close()
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -271,13 +276,12 @@ class ExperienceStore:
         scratch = self.root / "scratch" / split
         shutil.rmtree(scratch, ignore_errors=True)  # stale memmaps of a previous process
         storage = LazyMemmapStorage(self._state["capacity"][split], scratch_dir=scratch)
-        storage.checkpointer = _FilledSlotsCheckpointer()
         sampler = (RandomSampler() if split == REPAIR
                    else SliceSampler(slice_len=self._state["slice_len"], traj_key=keys.EPISODE))
-        return TensorDictReplayBuffer(storage=storage, sampler=sampler)
+        return TensorDictReplayBuffer(storage=storage, sampler=sampler, checkpointer=_FilledSlotsCheckpointer())
 
     def _load_snapshots(self) -> None:
-        counts = {SUCCESS: 0, FAIL: 0}
+        counts = {SUCCESS: 0, FAIL: 0, REPAIR: self._state.get("counts", {}).get(REPAIR)}
         for rec in self._state["episodes"]:
             counts[rec["store_split"]] += rec["length"]
         for split in SPLITS:
@@ -289,6 +293,10 @@ class ExperienceStore:
                                                "snapshot; the store is corrupt.")
                 continue
             path = self.root / "snapshots" / name
+            cap = self._state["capacity"][split]
+            if (expected or 0) > cap:
+                raise ExperienceStoreError(f"{self.root}: D_{split} holds {expected} entries, more than capacity="
+                                           f"{cap}; open it with capacity >= {expected}.")
             for f in (path / "buffer_metadata.json", path / "storage" / "storage_metadata.json",
                       path / "storage" / "meta.json"):
                 if not f.is_file():
@@ -304,7 +312,7 @@ class ExperienceStore:
                                            f"({type(err).__name__}: {err}).") from None
             n = len(self._buffers[split])
             if expected is not None and n != expected:
-                raise ExperienceStoreError(f"{path}: holds {n} frames, {STORE_FILE} lists {expected}; corrupt.")
+                raise ExperienceStoreError(f"{path}: holds {n} entries, {STORE_FILE} lists {expected}; corrupt.")
 
     def _collect_garbage(self) -> None:
         """Remove temporary and unreferenced snapshot directories (left by a crash mid-save)."""
@@ -327,7 +335,7 @@ class ExperienceStore:
         self._lock.close()
         self._lock = None
 
-    def __enter__(self) -> "ExperienceStore":
+    def __enter__(self) -> ExperienceStore:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -446,10 +454,11 @@ class ExperienceStore:
             out.append((td, {k: v for k, v in r.items() if k not in _RECORD_KEYS}))
         return out
 
-    def windows(self, split: str, cfg: WindowConfig = WindowConfig(), vocab=None,
+    def windows(self, split: str, cfg: WindowConfig | None = None, vocab=None,
                 sources: str | tuple | list | None = None) -> EpisodeWindows:
-        """``EpisodeWindows`` over the episodes of ``split`` (raises if there are none)."""
-        return EpisodeWindows(self.episodes(split, sources, require=True), cfg, vocab=vocab)
+        """``EpisodeWindows`` over the episodes of ``split`` (raises if there are none). Pass the same
+        ``vocab`` for every split so instruction ids agree."""
+        return EpisodeWindows(self.episodes(split, sources, require=True), cfg or WindowConfig(), vocab=vocab)
 
     def buffer(self, split: str) -> TensorDictReplayBuffer:
         """The TorchRL buffer of a split, for sampling (add data through the store, not the buffer)."""

@@ -32,10 +32,20 @@ import numpy as np
 from tensordict import TensorDict
 
 from dgacrl import keys
-from dgacrl.data.episode import episode_from_steps, list_episodes, load_episode, make_meta, save_episode
+from dgacrl.data.episode import (
+    episode_from_steps,
+    list_episodes,
+    load_episode,
+    make_meta,
+    save_episode,
+)
 from dgacrl.experts.human_recorder import next_index, rollout
 from dgacrl.improve.precontact import AdaptationController, PreContactConfig
-from dgacrl.improve.proposer import AffordanceProposer, InstructionProposer, NoProposalError
+from dgacrl.improve.proposer import (
+    AffordanceProposer,
+    InstructionProposer,
+    NoProposalError,
+)
 
 SOURCE = "adaptation"
 SCENE_TASK = "box"
@@ -169,8 +179,8 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
         os.makedirs(out_dir, exist_ok=True)
     envs = _Envs(embodiment, _obs_config(info))
     out = CollectedEpisodes()
-    stats = {"episodes": 0, "successes": 0, "skipped_invalid": 0, "no_proposal": 0, "scene_mismatch": 0, "gave_up_indices": [],
-             "first_index": first, "frames": 0, "per_task": {}}
+    stats = {"episodes": 0, "successes": 0, "skipped_invalid": 0, "no_proposal": 0, "scene_mismatch": 0,
+             "gave_up_indices": [], "first_index": first, "frames": 0, "per_task": {}}
     start = time.perf_counter()
     try:
         for index in range(first, first + n_episodes):
@@ -232,7 +242,7 @@ def adapt_models(models, episodes, info: dict, steps: int, batch_size: int = 32,
     ``episodes``: ``(TensorDict, meta)`` pairs, episode directories, or a directory of episodes. ``info``:
     ``load_bundle``'s (``window`` and ``vocab``; with ``config`` the result is also saved as
     ``out/models.pt``). Loss: ``JointModule(LossWeights(policy=0, dynamics=1, value=1, td=td_weight))``,
-    AdamW at ``lr`` (paper 1e-4), the shared ``make_trainer`` (logs under ``out/logs``, ``last.ckpt``
+    AdamW at ``lr`` (paper 1e-4), the shared ``train.fit.make_trainer`` (logs under ``out/logs``, ``last.ckpt``
     under ``out/checkpoints``; an interrupted run resumes from it when ``resume``). The normalizers stay
     those of pretraining. Returns ``(models, log_dir)``.
     """
@@ -241,8 +251,9 @@ def adapt_models(models, episodes, info: dict, steps: int, batch_size: int = 32,
     from dgacrl.config import TrainerSchema
     from dgacrl.data.datamodule import EpisodeDataModule
     from dgacrl.train.bundle import save_bundle
+    from dgacrl.train.fit import make_trainer
     from dgacrl.train.module import JointModule, LossWeights, OptimConfig
-    from dgacrl.train.pretrain import ThroughputMeter, make_trainer
+    from dgacrl.train.pretrain import ThroughputMeter
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}.")

@@ -218,9 +218,9 @@ class AffordanceProposer:
 
     def _feasible(self, env, obj: SceneObject, aff: Affordance, kwargs: dict, first: dict) -> bool:
         task = self._task(aff.task, kwargs)
-        if hasattr(task, "layout_ok") and "cube" in first and "box" in first:
-            if not task.layout_ok(first["cube"].position[:2], first["box"].position[:2]):
-                return False
+        if (hasattr(task, "layout_ok") and "cube" in first and "box" in first
+                and not task.layout_ok(first["cube"].position[:2], first["box"].position[:2])):
+            return False
         if env is not None:
             pos = self.contact(obj, aff, kwargs).position
             ws = env.unwrapped.embodiment.workspace

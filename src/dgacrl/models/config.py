@@ -21,7 +21,7 @@ from typing import Any
 from dgacrl import keys
 from dgacrl.geometry import ACTION_DIM
 
-TAU_DISTS = ("uniform", "logit_normal")
+TAU_DISTS = ("uniform", "logit_normal", "beta")
 
 
 def _positive(name: str, value: int, hint: str = "") -> None:

@@ -58,13 +58,18 @@ def sample_tau(
     dist: str = "uniform",
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
-    """``-> [batch]`` flow times in ``[0, 1)``: ``"uniform"`` U[0, 1) or ``"logit_normal"`` sigmoid(N(0, 1))."""
+    """``-> [batch]`` flow times in ``[0, 1)``: ``"uniform"`` U[0, 1), ``"logit_normal"`` sigmoid(N(0, 1)),
+    or ``"beta"`` (pi0, Black et al. 2024): ``tau = 0.999 (1 - u)``, ``u ~ Beta(1.5, 1)``, which puts more
+    mass on noisy times (tau -> 0 is noise here), where the prediction must come from the conditioning."""
+    if dist == "beta":
+        u = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0)).sample((batch,)).to(device=device, dtype=dtype)
+        return 0.999 * (1.0 - u)
     if dist == "uniform":
         return torch.rand(batch, generator=generator, device=device, dtype=dtype)
     if dist == "logit_normal":
         tau = torch.sigmoid(torch.randn(batch, generator=generator, device=device, dtype=dtype))
         return tau.clamp_max(1.0 - torch.finfo(dtype).eps)  # sigmoid may round to exactly 1
-    raise ValueError(f"unknown tau distribution {dist!r}; expected 'uniform' or 'logit_normal'")
+    raise ValueError(f"unknown tau distribution {dist!r}; expected 'uniform', 'logit_normal' or 'beta'")
 
 
 def euler_integrate(

@@ -89,6 +89,17 @@ class ValueModel(nn.Module):
             q = blk(q, memory=memory, memory_mask=mask)
         return self.head(q[:, 0]).squeeze(-1).reshape(lead)
 
+    def state_embedding(self, td: TensorDictBase) -> Tensor:
+        """Pooled state feature ``[B, W]``: the value token after the decoder and the head's LayerNorm (the
+        input of the final linear layer); DGAC's ``"embedding"`` similarity compares states with it."""
+        feats = {}
+        hook = self.head[0].register_forward_hook(lambda mod, inp, out: feats.setdefault("f", out))
+        try:
+            self(td)
+        finally:
+            hook.remove()
+        return feats["f"]
+
     def score_predictions(
         self, td: TensorDictBase, z_hat: Tensor, p_hat: Tensor, wrist: Tensor | None = None
     ) -> Tensor:

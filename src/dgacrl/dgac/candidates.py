@@ -1,0 +1,111 @@
+"""Candidate generation and scoring of DGAC (paper Eq. comp_fm and Alg. 1 lines 3-6).
+
+- ``sample_candidates``: ``N`` action chunks per failed state by integrating the composed velocity field
+  ``v^(n) = v(a^tau, tau; h_t) + w_n [v(a^tau, tau; h~_t) - v(a^tau, tau; h_t)]`` (``flow.compose_velocity``)
+  from Gaussian noise; both contexts share one batched policy forward per Euler step, over ``B * N`` rows.
+- ``score_candidates``: ``o^_{t+H-1}^(n) = f(o_{t-H'+1:t}, a^(n))`` and ``V_{t+H-1}^(n) = V(o^^(n))``, with the
+  wrist of the predicted state taken as the candidate's last action ``a_{t+H-1}^(n)``.
+- ``draw_noise``: all random numbers of a batch of states, drawn state by state from one generator, so a
+  state's candidates do not depend on how the states are batched.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+
+from dgacrl.models import flow
+
+
+class CandidateNoise(NamedTuple):
+    """Random inputs of DGAC for ``B`` states and ``N`` candidates (CPU or any device)."""
+
+    w_n: Tensor  # [B, N] composition weights, U(w_low, w_high)
+    eps_a: Tensor  # [B, N, H, A] policy noise (normalized action space)
+    eps_z: Tensor  # [B, N, Lz, D] dynamics noise, visual tokens
+    eps_p: Tensor  # [B, N, Lp, H', 3] dynamics noise, points
+    u: Tensor  # [B] one uniform per state (random selection, V3)
+
+    def to(self, device: torch.device | str) -> CandidateNoise:
+        return CandidateNoise(*(t.to(device) for t in self))
+
+
+def draw_noise(
+    generator: torch.Generator,
+    n_states: int,
+    n_candidates: int,
+    chunk: tuple[int, int],
+    tokens: tuple[int, int],
+    points: tuple[int, int],
+    w_low: float = 0.1,
+    w_high: float = 1.0,
+) -> CandidateNoise:
+    """``B = n_states`` states x ``N = n_candidates``: ``chunk = (H, A)``, ``tokens = (Lz, D)``, ``points = (Lp, H')``.
+
+    For each state in order: ``w_n [N]`` (``flow.sample_composition_weights``), ``eps_a``, ``eps_z``, ``eps_p``,
+    ``u`` from ``generator`` (CPU). Drawing per state keeps ``draw(B=2) == cat(draw(B=1), draw(B=1))``.
+    """
+    N = n_candidates
+    per = []
+    for _ in range(n_states):
+        per.append((flow.sample_composition_weights(N, w_low, w_high, generator=generator),
+                    torch.randn(N, *chunk, generator=generator),
+                    torch.randn(N, *tokens, generator=generator),
+                    torch.randn(N, points[0], points[1], 3, generator=generator),
+                    torch.rand((), generator=generator)))
+    if not per:
+        return CandidateNoise(torch.zeros(0, N), torch.zeros(0, N, *chunk), torch.zeros(0, N, *tokens),
+                              torch.zeros(0, N, points[0], points[1], 3), torch.zeros(0))
+    return CandidateNoise(*(torch.stack(x) for x in zip(*per, strict=True)))
+
+
+def sample_candidates(
+    policy: nn.Module,
+    h_t: TensorDictBase,
+    h_tilde: TensorDictBase,
+    w_n: Tensor,
+    eps_a: Tensor,
+    steps: int | None = None,
+) -> Tensor:
+    """Eq. comp_fm: ``h_t [B], h~_t [B]`` (encoded contexts), ``w_n [B, N]``, ``eps_a [B, N, H, A]`` -> ``[B, N, H, A]``.
+
+    Row ``b * N + n`` of the integration is candidate ``n`` of state ``b`` (``policy.expand_context``); one
+    ``policy.sample(..., velocity_fn=...)`` call integrates all ``B * N`` candidates (world-frame output).
+    ``w_n = 0`` reproduces plain sampling under ``h_t``, ``w_n = 1`` under ``h~_t``.
+    """
+    B, N = w_n.shape
+    if eps_a.shape[:2] != (B, N):
+        raise ValueError(f"eps_a must be [{B}, {N}, H, A], got {tuple(eps_a.shape)}")
+    h = policy.expand_context(h_t, N)
+    both = torch.cat([h, policy.expand_context(h_tilde, N)], dim=0)  # [2BN]: current | reference
+    w = w_n.reshape(B * N).to(eps_a.dtype)
+
+    def composed_velocity(a: Tensor, tau: Tensor) -> Tensor:
+        v_t, v_tilde = policy.velocity(torch.cat([a, a]), torch.cat([tau, tau]), both).chunk(2)
+        return flow.compose_velocity(v_t.to(a.dtype), v_tilde.to(a.dtype), w)
+
+    a = policy.sample(h, noise=eps_a.reshape(B * N, *eps_a.shape[2:]), steps=steps, velocity_fn=composed_velocity)
+    return a.float().reshape(B, N, *a.shape[1:])
+
+
+def score_candidates(
+    dynamics: nn.Module,
+    value: nn.Module,
+    td: TensorDictBase,
+    chunks: Tensor,
+    eps_z: Tensor | None = None,
+    eps_p: Tensor | None = None,
+    steps: int | None = None,
+) -> Tensor:
+    """Alg. 1 lines 4-5: predicted future value of each candidate, ``td [B]``, ``chunks [B, N, H, 20] -> [B, N]``.
+
+    ``f`` predicts ``(z^, P^)`` of every candidate (the history encoded once per state); ``V`` scores them with
+    the candidate's last action as the wrist state. ``eps_z [B, N, Lz, D]`` and ``eps_p [B, N, Lp, H', 3]``
+    fix the dynamics noise (both or neither).
+    """
+    noise = None if eps_z is None else (eps_z, eps_p)
+    z_hat, p_hat = dynamics.predict(td, chunks, steps=steps, noise=noise)
+    return value.score_predictions(td, z_hat.float(), p_hat.float(), wrist=chunks[:, :, -1]).float()

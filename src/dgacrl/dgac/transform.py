@@ -1,0 +1,301 @@
+"""``DGACTransform``: Dynamics-Guided Action Correction (paper Alg. 1) as a TorchRL ``Transform``.
+
+For a batch ``[B]`` of failed windows (the window contract of ``dgacrl.keys`` / ``data.windows``) and a
+reference bank ``D_succ`` set with ``set_reference``:
+
+1. retrieve ``o~_t`` (value TopK, then the most similar state; ``retrieval.retrieve``);
+2. keep the recoverable states (``|V(o~_t) - V(o_t)| <= delta_v``, ``sim >= delta_s``, same instruction);
+3. sample ``N`` candidates by integrating the composed velocity of ``h_t`` and ``h~_t`` (Eq. comp_fm);
+4. predict each candidate's future with ``f`` and score it with ``V``;
+5. select one (``selection``: max = ours, random/median/min = V3/V4/V5; ``reference`` = V2 copies the
+   reference's chunk; ``none`` = V1 repairs nothing) and relabel ``action_chunk`` where repaired.
+
+Used in a ``TensorDictReplayBuffer(transform=...)`` it relabels what ``sample`` returns and leaves what
+``extend`` stores untouched (``_inv_call`` is the identity); ``Compose`` works too. See docs/dgac.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
+from torchrl.envs.transforms import Transform
+
+from dgacrl import keys
+from dgacrl.dgac import candidates as C
+from dgacrl.dgac import retrieval as R
+from dgacrl.dgac.selection import TRANSFORM_MODES, check_selection, get_selector
+from dgacrl.models.policy import NUM_INDICATORS
+
+EMPTY_BANK = "D_succ is empty: collect or load successful episodes before DGAC"
+#: Window keys DGAC reads (policy ``hist_*`` keys too when ``policy_history > 1``).
+IN_KEYS = (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST, keys.ACTION_CHUNK)
+#: Keys DGAC writes on every window it sees.
+OUT_KEYS = (keys.ACTION_CHUNK, keys.ORIGINAL_ACTION, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX,
+            keys.SIMILARITY, keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN)
+FEATURES = "features"  # nested key of the bank: the similarity features of D_succ
+
+
+def _int(name: str, value: object, low: int, hint: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"DGACConfig.{name} must be an integer >= {low}, got {name}={value!r}; {hint}")
+
+
+@dataclass(frozen=True)
+class DGACConfig:
+    """Settings of Alg. 1 (paper names). Values without a paper source are ours (docs/dgac.md).
+
+    ``n_candidates`` N (paper 16); ``top_k`` k of the value stage; ``delta_v`` / ``delta_s`` the recoverability
+    thresholds (``V`` lies in [-1, 1]; with ``"geometric"`` similarity ``sim >= delta_s`` means a scene distance
+    ``d <= -sigma_s ln(delta_s)``, 6.0 cm at the defaults); ``w_low``, ``w_high`` the range of ``w_n``
+    (paper U(0.1, 1)); ``indicator`` the I of both contexts ``h_t`` and ``h~_t``; ``policy_steps`` /
+    ``dynamics_steps`` Euler steps inside DGAC (None: the model's ``flow_steps``); ``batch_size`` failed
+    states per chunk (``batch_size * n_candidates`` rows per forward); ``bf16`` runs the networks under
+    bfloat16 autocast; ``seed`` seeds the transform's generator.
+    """
+
+    n_candidates: int = 16
+    top_k: int = 8
+    delta_v: float = 0.3
+    delta_s: float = 0.3
+    w_low: float = 0.1
+    w_high: float = 1.0
+    selection: str = "max"
+    indicator: int = 1
+    policy_steps: int | None = 5
+    dynamics_steps: int | None = 2
+    batch_size: int = 32
+    similarity: str = "geometric"
+    sigma_s: float = 0.05
+    bf16: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _int("n_candidates", self.n_candidates, 1, "it is N, the candidates per failed state (paper 16)")
+        _int("top_k", self.top_k, 1, "it is k of the value TopK stage (Eq. retrieval), e.g. 8")
+        _int("batch_size", self.batch_size, 1, "failed states per chunk, e.g. 32")
+        for name in ("policy_steps", "dynamics_steps"):
+            v = getattr(self, name)
+            if v is not None:
+                _int(name, v, 1, "Euler steps inside DGAC, or None for the model's flow_steps")
+        if not self.delta_v >= 0:  # also rejects NaN
+            raise ValueError(f"DGACConfig.delta_v must be >= 0 (a value gap; V lies in [-1, 1]), got "
+                             f"{self.delta_v=}; use float('inf') to disable the value test.")
+        if not 0.0 <= self.delta_s <= 1.0:
+            raise ValueError(f"DGACConfig.delta_s must be in [0, 1] (similarities lie in [0, 1]), got "
+                             f"{self.delta_s=}; use 0 to disable the similarity test.")
+        if not 0.0 <= self.w_low <= self.w_high:
+            raise ValueError(f"DGACConfig needs 0 <= w_low <= w_high (paper w_n ~ U(0.1, 1)), got "
+                             f"{self.w_low=} and {self.w_high=}.")
+        check_selection(self.selection)
+        R.make_similarity(self.similarity, sigma_s=self.sigma_s)  # unknown name / bad sigma_s raise here
+        if isinstance(self.indicator, bool) or self.indicator not in range(NUM_INDICATORS):
+            raise ValueError(f"DGACConfig.indicator must be 0, 1 or 2 (null), got {self.indicator!r}; the paper "
+                             "conditions both contexts on I = 1.")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"DGACConfig.seed must be an int, got {self.seed!r}")
+
+
+@contextlib.contextmanager
+def _eval(*modules: nn.Module) -> Iterator[None]:
+    """Put ``modules`` in eval mode (no dropout) and restore their training flags afterwards."""
+    flags = [m.training for m in modules]
+    try:
+        for m in modules:
+            m.eval()
+        yield
+    finally:
+        for m, f in zip(modules, flags, strict=True):
+            m.train(f)
+
+
+@torch.no_grad()
+def build_reference_bank(
+    policy: nn.Module,
+    value: nn.Module,
+    similarity: R.Similarity,
+    succ: TensorDictBase,
+    indicator: int,
+    batch_size: int = 256,
+    keep_actions: bool = False,
+) -> TensorDict:
+    """What DGAC needs of ``D_succ`` windows ``[M]``: a TensorDict ``[M]`` with ``value`` V(o') ``[M]``,
+    ``instruction_id`` ``[M]`` (if present), ``features`` (``similarity.features``), the reference policy
+    contexts ``h~`` (``context [M, Lc, W]``, ``context_mask [M, Lc]``, encoded with ``indicator``) and, with
+    ``keep_actions``, ``action_chunk [M, H, 20]`` (V2)."""
+    parts = []
+    for s in range(0, succ.batch_size[0], batch_size):
+        td = succ[s : s + batch_size]
+        part = policy.encode(td, indicator=indicator)
+        part[keys.VALUE] = value(td).float()
+        part[FEATURES] = similarity.features(td, value)
+        if keys.INSTRUCTION_ID in td.keys():
+            part[keys.INSTRUCTION_ID] = td[keys.INSTRUCTION_ID].long()
+        if keep_actions:
+            part[keys.ACTION_CHUNK] = td[keys.ACTION_CHUNK].float()
+        parts.append(part)
+    return torch.cat(parts, dim=0)
+
+
+class DGACTransform(Transform):
+    """Relabel failed windows ``[B]`` with DGAC's corrective action chunks (paper Alg. 1, docs/dgac.md).
+
+    ``DGACTransform(policy, dynamics, value, cfg)``, then ``set_reference(succ_windows [M])``; ``forward(td)``
+    returns ``td`` with ``action_chunk [B, H, 20]`` relabeled where ``repaired [B]`` and the diagnostics
+    ``original_action_chunk``, ``recoverable``, ``retrieved_index`` (-1: none), ``similarity``, ``value_gap``,
+    ``pred_value``, ``value_gain = pred_value - V(o_t)`` (NaN where not repaired). Every window is treated
+    as a failed state. Runs under ``torch.no_grad`` with the models in eval mode; deterministic for a seed
+    (noise is drawn state by state, so batching does not change results). ``stats()`` counts the work.
+    """
+
+    def __init__(self, policy: nn.Module, dynamics: nn.Module, value: nn.Module, cfg: DGACConfig | None = None):
+        super().__init__(in_keys=list(IN_KEYS), out_keys=list(OUT_KEYS))
+        self.cfg = cfg = cfg or DGACConfig()
+        self.policy, self.dynamics, self.value = policy, dynamics, value
+        self.similarity = R.make_similarity(cfg.similarity, sigma_s=cfg.sigma_s)
+        self.mode = cfg.selection
+        self.selector = None if cfg.selection in TRANSFORM_MODES else get_selector(cfg.selection)
+        self.register_buffer("delta_v", torch.tensor(float(cfg.delta_v)))
+        self.register_buffer("delta_s", torch.tensor(float(cfg.delta_s)))
+        self._bank: TensorDict | None = None  # build_reference_bank(D_succ), moved to the data's device on use
+        self.manual_seed(cfg.seed)
+        self.reset_stats()
+
+    # --- state -----------------------------------------------------------------------------------------
+    def manual_seed(self, seed: int) -> None:
+        """Restart the transform's generator (all DGAC noise is drawn from it, on CPU)."""
+        self._generator = torch.Generator().manual_seed(int(seed))
+
+    def reset_stats(self) -> None:
+        self._counts = {"failed_states": 0, "recoverable": 0, "repaired": 0}
+        self._seconds = 0.0
+
+    def stats(self) -> dict:
+        """``{"failed_states", "recoverable", "repaired", "seconds", "corrections_per_s"}`` since the last
+        ``reset_stats``; ``corrections_per_s`` = failed states processed per second of ``forward``."""
+        rate = self._counts["failed_states"] / self._seconds if self._seconds > 0 else 0.0
+        return {**self._counts, "seconds": self._seconds, "corrections_per_s": rate}
+
+    @property
+    def bank_size(self) -> int:
+        return 0 if self._bank is None else int(self._bank.batch_size[0])
+
+    def set_reference(self, succ_windows: TensorDictBase) -> DGACTransform:
+        """Set ``D_succ`` (windows ``[M]``): precompute ``V(o')``, the similarity features and the reference
+        contexts ``h~`` once (call again after the models change). An empty bank raises ``ValueError``."""
+        if succ_windows is None or succ_windows.batch_size[0] == 0:
+            raise ValueError(EMPTY_BANK)
+        with _eval(self.policy, self.value), self._autocast():
+            bank = build_reference_bank(self.policy, self.value, self.similarity, succ_windows, self.cfg.indicator,
+                                        keep_actions=self.mode == "reference")
+        self._bank = bank
+        return self
+
+    # --- TorchRL hooks ---------------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Replay-buffer ``sample`` / offline use: relabel ``tensordict [B]`` (see class docstring)."""
+        return self._call(tensordict)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Identity: a buffer's ``extend`` stores the original failed windows, never relabeled ones."""
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec):
+        """Unchanged: DGAC relabels stored windows, it adds nothing to an environment's observations."""
+        return observation_spec
+
+    @torch.no_grad()
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._bank is None or self.bank_size == 0:
+            raise RuntimeError(f"{EMPTY_BANK} (call set_reference(succ_windows) first).")
+        missing = [k for k in IN_KEYS if k not in tensordict.keys()]
+        if missing:
+            raise KeyError(f"DGACTransform needs training windows (dgacrl.keys 'Training windows'); missing "
+                           f"{missing}. It relabels replay-buffer samples of failed windows, not env steps.")
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"DGACTransform expects a batch [B] of windows, got batch_size "
+                             f"{tuple(tensordict.batch_size)}; reshape(-1) first.")
+        t0 = time.perf_counter()
+        B = tensordict.batch_size[0]
+        with _eval(self.policy, self.dynamics, self.value):
+            outs = [self._correct(tensordict[s : s + self.cfg.batch_size]) for s in range(0, B, self.cfg.batch_size)]
+        for key in OUT_KEYS:
+            tensordict.set(key, torch.cat([o[key] for o in outs]) if outs else self._empty(tensordict, key))
+        self._seconds += time.perf_counter() - t0
+        self._counts["failed_states"] += B
+        self._counts["recoverable"] += int(tensordict[keys.RECOVERABLE].sum())
+        self._counts["repaired"] += int(tensordict[keys.REPAIRED].sum())
+        return tensordict
+
+    # --- Alg. 1 on one chunk -----------------------------------------------------------------------------
+    def _autocast(self):
+        device = next(self.policy.parameters()).device
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    def _correct(self, td: TensorDictBase) -> dict[str, Tensor]:
+        cfg, bank = self.cfg, self._bank
+        if bank.device != td.device:
+            bank = self._bank = bank.to(td.device)
+        original = td.get(keys.ORIGINAL_ACTION, td[keys.ACTION_CHUNK])  # idempotent on relabeled windows
+        with self._autocast():
+            v_t = self.value(td).float()  # V(o_t) [b]
+            ret = R.retrieve(v_t, bank[keys.VALUE], self.similarity.features(td, self.value), bank[FEATURES],
+                             self.similarity, cfg.top_k, td.get(keys.INSTRUCTION_ID, None),
+                             bank.get(keys.INSTRUCTION_ID, None))
+        rec = R.recoverable(ret.value_gap, ret.similarity, float(self.delta_v), float(self.delta_s), ret.valid)
+        b = td.batch_size[0]
+        out = {keys.ORIGINAL_ACTION: original, keys.RECOVERABLE: rec, keys.RETRIEVED_INDEX: ret.index,
+               keys.SIMILARITY: ret.similarity, keys.VALUE_GAP: ret.value_gap}
+        pred = torch.full((b,), float("nan"), device=v_t.device)
+        repaired = torch.zeros(b, dtype=torch.bool, device=v_t.device)
+        action = original
+        rows = rec.nonzero().squeeze(-1)
+        if self.mode != "none" and len(rows):
+            a_star, v_star = self._repair(td[rows], ret.index[rows])
+            action = original.clone()
+            action[rows] = a_star.to(original.dtype)
+            pred[rows], repaired[rows] = v_star, True
+        out.update({keys.ACTION_CHUNK: action, keys.REPAIRED: repaired, keys.PRED_VALUE: pred,
+                    keys.VALUE_GAIN: pred - v_t})
+        return out
+
+    def _repair(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor]:
+        """Recoverable states ``td [R]`` with references ``ref [R]`` -> ``(a* [R, H, 20], V(o^*) [R])``."""
+        cfg, bank, dev = self.cfg, self._bank, td.device
+        n = 1 if self.mode == "reference" else cfg.n_candidates
+        p, f = self.policy, self.dynamics
+        noise = C.draw_noise(self._generator, td.batch_size[0], n, (p.horizon, p.action_dim), (f.Lz, f.D),
+                             (f.Lp, f.Hp), cfg.w_low, cfg.w_high).to(dev)
+        with self._autocast():
+            if self.mode == "reference":  # V2: the reference's own chunk is the only candidate
+                chunks = bank[keys.ACTION_CHUNK][ref][:, None]
+            else:
+                h_t = p.encode(td, indicator=cfg.indicator)
+                h_tilde = bank.select(keys.CONTEXT, keys.CONTEXT_MASK)[ref]
+                chunks = C.sample_candidates(p, h_t, h_tilde, noise.w_n, noise.eps_a, cfg.policy_steps)
+            values = C.score_candidates(f, self.value, td, chunks, noise.eps_z, noise.eps_p, cfg.dynamics_steps)
+        pick = torch.zeros(len(ref), dtype=torch.long, device=dev) if self.selector is None \
+            else self.selector(values, noise.u)
+        rows = torch.arange(len(ref), device=dev)
+        return chunks[rows, pick], values[rows, pick]
+
+    def _empty(self, td: TensorDictBase, key: str) -> Tensor:
+        """Zero-length output of ``key`` for an empty batch."""
+        like = {keys.ACTION_CHUNK: td[keys.ACTION_CHUNK], keys.ORIGINAL_ACTION: td[keys.ACTION_CHUNK]}
+        if key in like:
+            return like[key]
+        dtype = {keys.REPAIRED: torch.bool, keys.RECOVERABLE: torch.bool, keys.RETRIEVED_INDEX: torch.long}
+        return torch.zeros(0, dtype=dtype.get(key, torch.float32), device=td.device)
+
+    def __repr__(self) -> str:
+        c = self.cfg
+        return (f"{type(self).__name__}(selection={c.selection!r}, N={c.n_candidates}, top_k={c.top_k}, "
+                f"delta_v={c.delta_v}, delta_s={c.delta_s}, similarity={c.similarity!r}, bank={self.bank_size})")
+
+
+__all__ = ["DGACConfig", "DGACTransform", "EMPTY_BANK", "build_reference_bank"]
