@@ -21,7 +21,7 @@ dynamics:
   mlp_ratio: 4.0
   dropout: 0.0
   points_per_token: 4  # 64 points -> 16 point tokens
-  visual_weight: 100.0 # paper
+  visual_weight: 1.0   # paper: 100 for DINO tokens; 1 for object tokens (docs/deviations.md)
   flow_steps: 10
 value:
   layers: 2          # value-token decoder layers (paper 8)

@@ -122,16 +122,21 @@ def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
     if bundle.is_file():
         log(f"adapted models from the cache: {bundle}")
         return bundle
+    from dgacrl.data.episode import list_episodes, load_episode
+
     models, info = load_bundle(pretrained)
-    log(f"robot adaptation: {p.adapt_episodes} autonomous episodes on {cfg.robot} (proposer + pre-contact + frozen pi)")
-    episodes = collect_adaptation_episodes(models, info, p.adapt_episodes, embodiment=cfg.robot, seed=ADAPT_SEEDS,
-                                           out_dir=root / "episodes")
+    ep_dir = root / "episodes"
+    have = len(list_episodes(ep_dir)) if ep_dir.is_dir() and any(ep_dir.glob("episode_*")) else 0
+    if have < p.adapt_episodes:  # resumable: collect only what is missing
+        log(f"robot adaptation: {p.adapt_episodes - have} autonomous episodes on {cfg.robot} "
+            "(instruction proposer + open-loop pre-contact + frozen human policy)")
+        collect_adaptation_episodes(models, info, p.adapt_episodes - have, embodiment=cfg.robot,
+                                    seed=ADAPT_SEEDS + have, out_dir=ep_dir)
+    episodes = [load_episode(e) for e in list_episodes(ep_dir)][: p.adapt_episodes]
     n_succ = sum(bool(m["success"]) for _, m in episodes)
     log(f"adaptation episodes: {n_succ}/{len(episodes)} succeeded; adapting f, V for {p.adapt_steps} steps (TD x10)")
     adapt_models(models, episodes, info, p.adapt_steps, batch_size=p.batch_size, td_weight=10.0, out=root,
-                 seed=cfg.seed)
-    save_bundle(bundle, models, info["config"], info["window"], info["vocab"],
-                extra={"stage": "adapt", "episodes": len(episodes), "successes": n_succ})
+                 seed=cfg.seed)  # writes root/models.pt
     return bundle
 
 

@@ -1,0 +1,1 @@
+"""Data: the on-disk episode format, training windows, datamodules, the experience store."""

@@ -1,0 +1,1 @@
+"""Self-improvement: robot adaptation, the loop, methods, advantages (import-free package)."""

@@ -1,0 +1,1 @@
+"""Training: the Lightning module, the shared trainer, pretraining, model bundles."""
