@@ -178,3 +178,21 @@ def test_vocabulary_mismatch_is_a_clear_error(bundle, tmp_path):
         check_vocabulary(["lift the cube"], small["vocab"])
     with pytest.raises(ValueError, match="vocabulary lacks"):
         collect_adaptation_episodes(models, small, 1, seed=0, proposer=lift_only)
+
+
+def test_proposer_restricted_to_the_policy_vocabulary():
+    import numpy as np
+
+    from dgacrl.envs import make_env
+    from dgacrl.improve.proposer import AffordanceProposer, NoProposalError
+
+    env = make_env("box", "franka")
+    obs, _ = env.reset(seed=3)
+    only = "put the cube in the box"
+    proposer = AffordanceProposer(vocabulary=[only])
+    for i in range(5):
+        assert proposer.propose(env, obs, np.random.default_rng(i)).instruction == only
+    import pytest
+
+    with pytest.raises(NoProposalError):
+        AffordanceProposer(vocabulary=["open the drawer"]).propose(env, obs, np.random.default_rng(0))

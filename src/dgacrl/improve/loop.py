@@ -111,6 +111,7 @@ def stage_pretrain(cfg: ImproveConfig) -> Path:
 # --- stage 2: autonomous robot adaptation -----------------------------------------------------------
 def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
     from dgacrl.improve.adaptation import adapt_models, collect_adaptation_episodes
+    from dgacrl.improve.proposer import AffordanceProposer
 
     p = cfg.profile
     if p.adapt_episodes == 0 or p.adapt_steps == 0:
@@ -131,7 +132,8 @@ def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
         log(f"robot adaptation: {p.adapt_episodes - have} autonomous episodes on {cfg.robot} "
             "(instruction proposer + open-loop pre-contact + frozen human policy)")
         collect_adaptation_episodes(models, info, p.adapt_episodes - have, embodiment=cfg.robot,
-                                    seed=ADAPT_SEEDS + have, out_dir=ep_dir)
+                                    seed=ADAPT_SEEDS + have, out_dir=ep_dir,
+                                    proposer=AffordanceProposer(vocabulary=info["vocab"]))
     episodes = [load_episode(e) for e in list_episodes(ep_dir)][: p.adapt_episodes]
     n_succ = sum(bool(m["success"]) for _, m in episodes)
     log(f"adaptation episodes: {n_succ}/{len(episodes)} succeeded; adapting f, V for {p.adapt_steps} steps (TD x10)")

@@ -170,12 +170,13 @@ class AffordanceProposer:
     free-space constraint (``layout_ok`` on the cube and box positions: nothing in the way of a push, a
     free target region) and a contact inside the embodiment's workspace — draws a task by ``weights``
     among the feasible ones and its parameter uniformly, and derives the contact target from the
-    object's pose (``ContactGeometry``).
+    object's pose (``ContactGeometry``). With ``vocabulary`` (e.g. the pretrained policy's instruction
+    vocabulary) only instructions in it are proposed — the policy must understand what it is asked.
     """
 
     def __init__(self, weights: Mapping[str, float] | None = None,
                  affordances: Mapping[str, tuple[Affordance, ...]] = AFFORDANCES,
-                 geometry: ContactGeometry = ContactGeometry()):
+                 geometry: ContactGeometry = ContactGeometry(), vocabulary=None):
         from dgacrl.envs.registry import TASKS
 
         self.weights = dict(DEFAULT_WEIGHTS if weights is None else weights)
@@ -189,6 +190,7 @@ class AffordanceProposer:
         if missing:
             raise ValueError(f"affordances run unknown task(s) {missing}; register them in envs.registry.TASKS.")
         self.affordances, self.geometry = dict(affordances), geometry
+        self.vocabulary = None if vocabulary is None else set(vocabulary)
         self._tasks: dict[tuple, object] = {}
 
     def _task(self, task: str, kwargs: dict):
@@ -212,6 +214,8 @@ class AffordanceProposer:
                 if self.weights.get(aff.task, 0.0) <= 0 or not set(aff.requires) <= present:
                     continue
                 for kwargs in task_choices(aff.task):
+                    if self.vocabulary is not None and instruction_of(aff.task, kwargs) not in self.vocabulary:
+                        continue
                     if self._feasible(env, obj, aff, kwargs, first):
                         out.append((obj, aff, kwargs))
         return out

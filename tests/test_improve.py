@@ -1,0 +1,80 @@
+"""The self-improvement pipeline end to end on tiny settings: methods, artifacts, resume, eval, table."""
+
+import json
+
+import pytest
+
+from dgacrl.cli import main
+from tests.helpers import record_box_episodes
+from tests.test_pretrain import TINY
+
+PROFILE = ["profile.adapt_episodes=2", "profile.adapt_steps=3", "profile.demos=2", "profile.bc_steps=4",
+           "profile.iterations=1", "profile.rollouts_per_iter=2", "profile.finetune_steps=3",
+           "profile.stage_eval_episodes=1", "profile.eval_episodes=2", "profile.batch_size=8", "threads=1"]
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pre")
+    record_box_episodes(root / "human", 3, max_steps=80)
+    record_box_episodes(root / "human", 1, seed=9, max_steps=20, start_index=3)
+    main(["pretrain", f"data={root / 'human'}", f"out={root}", f"hydra.run.dir={root}/hydra", "trainer.max_steps=3",
+          "metrics.policy_episodes=0", "metrics.dynamics_windows=16", "val_fraction=0.25", *TINY])
+    return root / "models.pt"
+
+
+def _improve(pretrained, out, method, *extra):
+    main(["improve", f"method={method}", f"pretrained={pretrained}", f"out={out}", f"cache={out.parent}/cache",
+          f"hydra.run.dir={out}/hydra", *TINY, *PROFILE, *extra])
+    return json.loads((out / "results.json").read_text())
+
+
+def test_dgac_run_writes_results_report_and_resumes(pretrained, tmp_path):
+    out = tmp_path / "dgac"
+    res = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    assert res["method"] == "dgac" and res["task"] == "box" and res["robot"] == "franka"
+    assert set(res["stages"]) == {"bc", "iter1"} and res["eval_episodes"] == 2
+    assert 0 <= res["final"]["success_rate"] <= 1 and len(res["final"]["ci95"]) == 2
+    d = res["dgac"]
+    assert d["failed_states"] >= d["recoverable"] >= d["repaired"] and d["corrections_per_s"] > 0
+    if d["failed_states"]:  # thresholds disabled: every failed state of a matching instruction is recoverable
+        assert d["recoverable"] == d["failed_states"] and d["repaired"] == d["failed_states"]
+    for f in ("report.md", "success.png", "final_policy.pt", "stages.json", "iter1/labels.pt"):
+        assert (out / f).is_file(), f
+    assert "| final |" in (out / "report.md").read_text()
+    # a finished run resumes instantly with the same results; another configuration is refused
+    again = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    assert again["final"] == res["final"] and again["stages"] == res["stages"]
+    with pytest.raises(SystemExit, match="holds a run with other settings \\(method='dgac'\\)"):
+        _improve(pretrained, out, "awr")
+
+
+@pytest.mark.parametrize("method", ["bc", "awr"])
+def test_baselines_share_the_loop(pretrained, tmp_path, method):
+    res = _improve(pretrained, tmp_path / method, method)
+    assert res["method"] == method
+    assert ("iter1" in res["stages"]) == (method != "bc")
+    assert "dgac" not in res
+
+
+def test_eval_and_table(pretrained, tmp_path, capsys):
+    out = tmp_path / "bc"
+    _improve(pretrained, out, "bc")
+    main(["eval", f"run={out}", "episodes=2", "seed=1000000", f"hydra.run.dir={out}/h2"])
+    ev = json.loads((out / "eval_1000000.json").read_text())
+    assert set(ev) >= {"success_rate", "ci95", "episodes", "seed"} and ev["episodes"] == 2
+    with pytest.raises(SystemExit, match="overlaps the training seeds"):
+        main(["eval", f"run={out}", "seed=5", f"hydra.run.dir={out}/h3"])
+    import tools.make_table as make_table
+
+    table = make_table.main([str(tmp_path)])
+    assert "| bc |" in table and "box/franka" in table
+
+
+def test_bad_improve_config(tmp_path):
+    with pytest.raises(SystemExit, match="Unknown method='sac'"):
+        main(["improve", "method=sac", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    with pytest.raises(SystemExit, match="dgac.delta_s must be in"):
+        main(["improve", "dgac.delta_s=3", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    with pytest.raises(SystemExit, match="eval_seed=10 overlaps"):
+        main(["improve", "eval_seed=10", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])

@@ -1,0 +1,177 @@
+"""Throughput of DGAC (corrected failed states per second) at a model preset, and the effect of Euler steps.
+
+    OMP_NUM_THREADS=2 python tools/bench_dgac.py [--preset cpu] [--bank 2000] [--states 64] [--batch 32]
+        [--single 8] [--candidates 16] [--steps 10/10,5/2,3/1,2/1] [--bf16] [--threads 2]
+        [--bundle models.pt --episodes DIR]      # trained models + recorded episodes instead of synthetic
+
+For each ``policy_steps/dynamics_steps`` pair it prints failed states corrected per second with the states
+batched (``--batch`` per chunk, ``N`` candidates each) and one at a time, their ratio, where the time of a
+batched chunk goes (policy sampling of the composed field, dynamics prediction, value scoring), and how far
+the result is from 10/10 steps with the same noise: the RMS distance (m) of the candidates' wrist positions,
+and for fixed candidates the rank correlation of the predicted values and the agreement of the argmax.
+Every state is made recoverable (``delta_v = inf, delta_s = 0``) so every state is corrected. Synthetic
+data and untrained (randomized) weights give valid timings; the fidelity numbers only mean something with
+``--bundle``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import torch
+
+from dgacrl import keys
+from dgacrl.dgac import DGACConfig, DGACTransform
+from dgacrl.dgac import candidates as C
+from dgacrl.models import fit_normalizers, load_model_config, make_models
+from dgacrl.models.synthetic import synthetic_windows
+
+
+def randomize_zero_inits(models) -> None:
+    """Random weights for the zero-initialized heads (an untrained model would make all candidates equal)."""
+    with torch.no_grad():
+        for m in models.modules():
+            if isinstance(m, torch.nn.Linear) and m.weight.abs().max() == 0:
+                m.weight.normal_(0.0, 0.2)
+
+
+def synthetic_setup(args):
+    cfg = load_model_config(args.preset)
+    torch.manual_seed(0)
+    models = make_models(cfg).eval()
+    fit_normalizers(models, synthetic_windows(cfg.shapes, 512, seed=1))
+    randomize_zero_inits(models)
+    return models, synthetic_windows(cfg.shapes, args.bank, seed=2), synthetic_windows(cfg.shapes, args.states, seed=3)
+
+
+def bundle_setup(args):
+    from dgacrl.data.windows import EpisodeWindows
+    from dgacrl.train.bundle import load_bundle
+
+    models, info = load_bundle(args.bundle)
+    paths = sorted(p.path for p in os.scandir(args.episodes) if p.is_dir())
+    ds = EpisodeWindows(paths, info["window"], vocab=info["vocab"])
+    g = torch.Generator().manual_seed(0)
+    succ = torch.nonzero(ds.ep_success[ds.frame_episode]).squeeze(-1)
+    fail = torch.nonzero(~ds.ep_success[ds.frame_episode]).squeeze(-1)
+    succ = succ[torch.randperm(len(succ), generator=g)[: args.bank]]
+    fail = fail[torch.randperm(len(fail), generator=g)[: args.states]]
+    return models.eval(), ds.__getitems__(succ), ds.__getitems__(fail)
+
+
+def transform(models, succ, **cfg) -> DGACTransform:
+    return DGACTransform(models["policy"], models["dynamics"], models["value"],
+                         DGACConfig(delta_v=float("inf"), delta_s=0.0, **cfg)).set_reference(succ)
+
+
+def states_per_s(dgac: DGACTransform, fail) -> float:
+    dgac(fail[:2].clone())  # warm-up (allocator, first-call overheads)
+    dgac.reset_stats()
+    t0 = time.perf_counter()
+    out = dgac(fail.clone())
+    dt = time.perf_counter() - t0
+    assert bool(out[keys.REPAIRED].all())
+    return len(fail) / dt
+
+
+@torch.no_grad()
+def breakdown(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int) -> tuple[float, float, float]:
+    """Seconds per batched chunk of ``fail``: (encode + sample composed field, dynamics predict, value score)."""
+    pol, dyn, val = models["policy"], models["dynamics"], models["value"]
+    cfg = dgac.cfg
+    ref = dgac._bank.select(keys.CONTEXT, keys.CONTEXT_MASK)[: len(fail)]
+    noise = C.draw_noise(torch.Generator().manual_seed(0), len(fail), n, (pol.horizon, pol.action_dim),
+                         (dyn.Lz, dyn.D), (dyn.Lp, dyn.Hp))
+    with dgac._autocast():
+        t0 = time.perf_counter()
+        chunks = C.sample_candidates(pol, pol.encode(fail, indicator=cfg.indicator), ref, noise.w_n, noise.eps_a,
+                                     steps[0])
+        t1 = time.perf_counter()
+        z, p = dyn.predict(fail, chunks, steps=steps[1], noise=(noise.eps_z, noise.eps_p))
+        t2 = time.perf_counter()
+        val.score_predictions(fail, z.float(), p.float(), wrist=chunks[:, :, -1])
+        t3 = time.perf_counter()
+    return t1 - t0, t2 - t1, t3 - t2
+
+
+def spearman(a, b) -> float:
+    ra, rb = a.argsort(1).argsort(1).float(), b.argsort(1).argsort(1).float()
+    ra, rb = ra - ra.mean(1, keepdim=True), rb - rb.mean(1, keepdim=True)
+    return float(((ra * rb).sum(1) / (ra.norm(dim=1) * rb.norm(dim=1)).clamp_min(1e-9)).mean())
+
+
+@torch.no_grad()
+def fidelity(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int, ref_steps=(10, 10)) -> dict:
+    """Effect of fewer Euler steps (and bf16) with the same noise: candidates vs ``ref_steps[0]`` fp32 policy
+    steps, and values of the same (reference) candidates vs ``ref_steps[1]`` fp32 dynamics steps."""
+    pol, dyn, val = models["policy"], models["dynamics"], models["value"]
+    ctx = dgac._bank.select(keys.CONTEXT, keys.CONTEXT_MASK)[: len(fail)]
+    noise = C.draw_noise(torch.Generator().manual_seed(1), len(fail), n, (pol.horizon, pol.action_dim),
+                         (dyn.Lz, dyn.D), (dyn.Lp, dyn.Hp))
+    h = pol.encode(fail, indicator=dgac.cfg.indicator)
+    a_ref = C.sample_candidates(pol, h, ctx, noise.w_n, noise.eps_a, ref_steps[0])  # fp32 reference
+    with dgac._autocast():
+        a = C.sample_candidates(pol, h, ctx, noise.w_n, noise.eps_a, steps[0])
+    pos = [0, 1, 2, 10, 11, 12]
+    rms = float((a - a_ref)[..., pos].reshape(-1, 2, 3).norm(dim=-1).square().mean().sqrt())
+    spread = float((a_ref - a_ref.mean(1, keepdim=True))[..., pos].reshape(-1, 2, 3).norm(dim=-1).square().mean()
+                   .sqrt())
+    v_ref = C.score_candidates(dyn, val, fail, a_ref, noise.eps_z, noise.eps_p, ref_steps[1])
+    with dgac._autocast():
+        v = C.score_candidates(dyn, val, fail, a_ref, noise.eps_z, noise.eps_p, steps[1])
+    return {"rms_m": rms, "spread_m": spread, "spearman": spearman(v, v_ref),
+            "argmax_agree": float((v.argmax(1) == v_ref.argmax(1)).float().mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--bank", type=int, default=2000, help="reference windows M in D_succ")
+    ap.add_argument("--states", type=int, default=64, help="failed states per batched measurement")
+    ap.add_argument("--batch", type=int, default=32, help="failed states per chunk (DGACConfig.batch_size)")
+    ap.add_argument("--single", type=int, default=8, help="failed states for the one-at-a-time measurement")
+    ap.add_argument("--candidates", type=int, default=16, help="N")
+    ap.add_argument("--steps", default="10/10,5/2,3/1,2/1", help="policy_steps/dynamics_steps pairs")
+    ap.add_argument("--bf16", action="store_true", help="also measure bfloat16 autocast")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--indicator", type=int, default=None, help="I of both contexts (default 1; bundle: its I)")
+    ap.add_argument("--bundle", default=None, help="a models.pt bundle (train/bundle.py)")
+    ap.add_argument("--episodes", default=None, help="episode directory for --bundle (success flags split it)")
+    ap.add_argument("--no-fidelity", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.bundle:
+        models, succ, fail = bundle_setup(args)
+        indicator = 2 if args.indicator is None else args.indicator  # human-pretrained: I = null
+    else:
+        models, succ, fail = synthetic_setup(args)
+        indicator = 1 if args.indicator is None else args.indicator
+    pairs = [tuple(int(x) for x in s.split("/")) for s in args.steps.split(",")]
+    load = os.getloadavg()[0]
+    print(f"preset={args.preset if not args.bundle else args.bundle} threads={torch.get_num_threads()} "
+          f"N={args.candidates} bank M={len(succ)} failed={len(fail)} batch={args.batch} "
+          f"load(1 min)={load:.2f} on {os.cpu_count()} cores")
+    header = (f"{'steps P/D':>9} {'dtype':>5} | {'batched st/s':>12} {'single st/s':>11} {'speedup':>7} | "
+              f"{'policy ms':>9} {'dyn ms':>7} {'value ms':>8} (per chunk of {args.batch})")
+    if not args.no_fidelity:
+        header += " | rms vs 10 (m) [spread]  rho(V)  argmax=="
+    print(header)
+    for bf16 in (False, True) if args.bf16 else (False,):
+        for P, D in pairs:
+            kw = dict(n_candidates=args.candidates, policy_steps=P, dynamics_steps=D, bf16=bf16, indicator=indicator)
+            batched = states_per_s(transform(models, succ, batch_size=args.batch, **kw), fail)
+            single = states_per_s(transform(models, succ, batch_size=1, **kw), fail[: args.single])
+            dgac = transform(models, succ, batch_size=args.batch, **kw)
+            t = breakdown(models, dgac, fail[: args.batch], (P, D), args.candidates)
+            line = (f"{P:>5}/{D:<3} {'bf16' if bf16 else 'fp32':>5} | {batched:12.1f} {single:11.1f} "
+                    f"{batched / single:6.1f}x | {t[0] * 1e3:9.0f} {t[1] * 1e3:7.0f} {t[2] * 1e3:8.0f}")
+            if not args.no_fidelity:
+                f = fidelity(models, dgac, fail[: min(16, len(fail))], (P, D), args.candidates)
+                line += f" | {f['rms_m']:.4f} [{f['spread_m']:.4f}]  {f['spearman']:6.3f}  {f['argmax_agree']:.2f}"
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
