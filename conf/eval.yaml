@@ -6,4 +6,4 @@ defaults:
 run: ???
 episodes: 50
 seed: 2000000   # first evaluation seed; must be >= 1,000,000 (disjoint from all training seeds)
-threads: 2
+threads: 1

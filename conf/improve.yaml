@@ -17,7 +17,7 @@ cache: outputs/cache  # pretraining/adaptation artifacts shared by runs with the
 eval_seed: 1000000    # first evaluation seed (all training/tuning seeds are below 1,000,000)
 guidance: 1.5         # CFG weight when deploying advantage-conditioned policies (1 = conditional only)
 execute: null         # actions played per sampled chunk (null: H // 2)
-threads: 2
+threads: 1            # torch threads; >1 only on an otherwise idle machine (FACTS.md: oversubscription)
 dgac:
   n_candidates: 16    # paper N
   top_k: 8

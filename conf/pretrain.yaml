@@ -20,7 +20,7 @@ trainer:
   val_every: 500
   checkpoint_every: 250
   log_every: 25
-  threads: 2
+  threads: 1
 metrics:
   dynamics_windows: 512
   policy_episodes: 50

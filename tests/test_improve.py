@@ -78,3 +78,24 @@ def test_bad_improve_config(tmp_path):
         main(["improve", "dgac.delta_s=3", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
     with pytest.raises(SystemExit, match="eval_seed=10 overlaps"):
         main(["improve", "eval_seed=10", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+
+
+def test_notebook_opens_a_run(pretrained, tmp_path):
+    """notebooks/inspect_run.ipynb executes on a finished tiny DGAC run."""
+    import os
+    from pathlib import Path
+
+    import nbformat
+    from nbclient import NotebookClient
+
+    out = tmp_path / "nb_run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "inspect_run.ipynb", as_version=4)
+    os.environ["DGACRL_RUN"] = str(out)
+    try:
+        NotebookClient(nb, timeout=300, kernel_name="python3").execute()
+    finally:
+        del os.environ["DGACRL_RUN"]
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "dgac on box/franka" in text and "D_repair:" in text
+    assert (out / "advantages.png").is_file()

@@ -70,7 +70,7 @@ class TrainerSchema:
     val_every: int = 500
     checkpoint_every: int = 250
     log_every: int = 25
-    threads: int = 2
+    threads: int = 1
 
     def validate(self) -> None:
         for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads"):
@@ -308,7 +308,7 @@ class ImproveConfig:
     eval_seed: int = 1_000_000
     guidance: float = 1.5
     execute: Any = None
-    threads: int = 2
+    threads: int = 1
     profile: ProfileSchema = field(default_factory=ProfileSchema)
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
@@ -346,7 +346,7 @@ class EvalConfig:
     run: str = "???"
     episodes: int = 50
     seed: int = 2_000_000
-    threads: int = 2
+    threads: int = 1
 
     def validate(self) -> "EvalConfig":
         from dgacrl.improve.rollouts import EVAL_SEED_BASE

@@ -12,7 +12,10 @@ def run_eval(cfg: EvalConfig) -> dict:
     from dgacrl.improve.loop import evaluate_policy
     from dgacrl.train.bundle import load_bundle
 
+    import torch
+
     cfg.validate()
+    torch.set_num_threads(cfg.threads)
     run = Path(cfg.run)
     results_path = run / "results.json"
     if not results_path.is_file():
