@@ -1,13 +1,13 @@
 """The ``dgacrl`` command: ``dgacrl [COMMAND] [hydra overrides...]``.
 
 Commands (each a Hydra config in ``conf/``):
-  demo             (default) scripted expert on Box for each embodiment: success rates + rollout videos
+  demo             scripted expert on Box for each embodiment: success rates + rollout videos
   expert-success   expert success table over embodiments × noise levels
   record-human     record the human-video corpus (floating hand) in the on-disk episode format
   pretrain         joint pretraining of policy, dynamics and value on a corpus; metrics.json
-  improve          the self-improvement pipeline (adaptation, BC, DGAC iterations); results.json, report.md
+  improve          (default) the self-improvement pipeline: human videos, pretraining, adaptation, BC, DGAC
+                   iterations, evaluation; results.json, report.md
   eval             evaluate the final policy of a finished improve run on evaluation seeds
-  record-human     record the simulated human-video corpus (``out=DIR episodes=N``)
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(int(os.environ.get("DGACRL_THREADS", "1")))
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = _commands()
-    name = "demo"
+    name = "improve"
     if argv and not argv[0].startswith("-") and "=" not in argv[0]:
         name = argv.pop(0)
     if name not in commands:

@@ -85,7 +85,7 @@ def _cache_key(*parts) -> str:
 def stage_pretrain(cfg: ImproveConfig) -> Path:
     """The human-pretrained bundle: ``cfg.pretrained``, or recorded + pretrained into the cache."""
     from dgacrl.config import PretrainConfig, PretrainMetricsSchema, RecordHumanConfig, TrainerSchema
-    from dgacrl.experts.human_recorder import record_corpus
+    from dgacrl.experts.human_recorder import next_index, record_corpus
     from dgacrl.train.pretrain import run_pretrain
 
     if cfg.pretrained:
@@ -97,8 +97,10 @@ def stage_pretrain(cfg: ImproveConfig) -> Path:
     if bundle.is_file():
         log(f"human-pretrained models from the cache: {bundle}")
         return bundle
-    log(f"recording {p.human_episodes} human-video episodes (floating hand) -> {root / 'human'}")
-    record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=p.human_episodes, seed=0))
+    missing = p.human_episodes - next_index(root / "human")  # resumable: record only what is missing
+    if missing > 0:
+        log(f"recording {missing} human-video episodes (floating hand) -> {root / 'human'}")
+        record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=missing, seed=0))
     log(f"pretraining pi, f, V for {p.pretrain_steps} steps")
     run_pretrain(PretrainConfig(
         data=str(root / "human"), out=str(root), seed=0, val_fraction=0.1, model=cfg.model,
