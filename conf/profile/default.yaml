@@ -6,7 +6,7 @@ adapt_episodes: 100
 adapt_steps: 600
 demos: 25
 demo_noise: 0.25
-bc_steps: 1500
+bc_steps: 3000
 iterations: 2
 rollouts_per_iter: 20
 finetune_steps: 400

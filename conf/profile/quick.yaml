@@ -6,7 +6,7 @@ adapt_episodes: 30      # paper ~400 robot episodes
 adapt_steps: 150        # paper 80k
 demos: 25               # paper 25 teleoperated demos
 demo_noise: 0.25        # the expert's default teleoperation noise
-bc_steps: 300           # paper 30k; the policy update of each iteration uses the same number
+bc_steps: 1000          # paper 30k; the policy update of each iteration uses the same number
 iterations: 2           # paper 2
 rollouts_per_iter: 20   # paper 20
 finetune_steps: 100     # paper 8k

@@ -229,7 +229,7 @@ class ProfileSchema:
     adapt_steps: int = 150
     demos: int = 25
     demo_noise: float = 0.25
-    bc_steps: int = 300
+    bc_steps: int = 1000
     iterations: int = 2
     rollouts_per_iter: int = 20
     finetune_steps: int = 100
