@@ -22,7 +22,9 @@ dgac:
   n_candidates: 16    # paper N
   top_k: 8
   delta_v: 0.3
-  delta_s: 0.3
+  delta_s: 0.3         # sim >= 0.3 <=> hand-relative scene distance <= 6 cm at sigma_s = 0.05
+  similarity: relative # hand-relative object positions (layouts are randomized per episode); or geometric
+  sigma_s: 0.05
   policy_steps: 5
   dynamics_steps: 2
   batch_size: 32

@@ -291,3 +291,38 @@ def test_embedding_similarity_in_the_transform(models, data):
     bank = torch.cat([succ, fail[:2]])
     out = make(models, bank, similarity="embedding", delta_v=1e-5, delta_s=0.999)(fail.clone())
     assert out[keys.REPAIRED][:2].all() and out[keys.RETRIEVED_INDEX][:2].tolist() == [40, 41]
+
+
+def test_relative_similarity_ignores_where_the_scene_is():
+    """'relative': a scene shifted on the table (objects and hand together) is the same situation."""
+    import torch
+    from tensordict import TensorDict
+
+    from dgacrl import keys
+    from dgacrl.dgac.retrieval import make_similarity
+
+    sim = make_similarity("relative", sigma_s=0.05)
+    tokens = torch.zeros(1, 3, 29)
+    tokens[0, 0, :3] = torch.tensor([0.5, 0.1, 0.02])
+    tokens[0, 1, :3] = torch.tensor([0.4, -0.2, 0.0])
+    mask = torch.tensor([[True, True, False]])
+    wrist = torch.zeros(1, 20)
+    wrist[0, :3] = torch.tensor([0.5, 0.1, 0.2])
+    wrist[0, 10:13] = wrist[0, :3]
+    q = TensorDict({keys.TOKENS: tokens, keys.TOKEN_MASK: mask, keys.WRIST: wrist}, batch_size=[1])
+    shift = torch.tensor([0.1, -0.15, 0.0])
+    t2, w2 = tokens.clone(), wrist.clone()
+    t2[0, :2, :3] += shift
+    w2[0, :3] += shift
+    w2[0, 10:13] += shift
+    moved = TensorDict({keys.TOKENS: t2, keys.TOKEN_MASK: mask, keys.WRIST: w2}, batch_size=[1])
+    fq, fr = sim.features(q), sim.features(moved)
+    same = sim.score(fq, fr[:, None])
+    assert torch.allclose(same, torch.ones(1, 1))
+    w3 = w2.clone()
+    w3[0, 2] += 0.05  # the hand 5 cm higher: a different stage
+    other = sim.score(fq, sim.features(TensorDict({keys.TOKENS: t2, keys.TOKEN_MASK: mask, keys.WRIST: w3},
+                                                  batch_size=[1]))[:, None])
+    assert float(other) == pytest.approx(float(torch.exp(torch.tensor(-1.0))), rel=1e-4)
+    geo = make_similarity("geometric", sigma_s=0.05)
+    assert float(geo.score(geo.features(q), geo.features(moved)[:, None])) < 0.01

@@ -259,6 +259,8 @@ class DGACSchema:
     policy_steps: int = 5
     dynamics_steps: int = 2
     batch_size: int = 32
+    similarity: str = "relative"
+    sigma_s: float = 0.05
 
 
 @dataclass
@@ -333,6 +335,9 @@ class ImproveConfig:
         if not 0 <= self.dgac.delta_s <= 1 or self.dgac.delta_v < 0:
             raise ValueError(f"dgac.delta_s must be in [0, 1] and dgac.delta_v >= 0, got {self.dgac.delta_s} and "
                              f"{self.dgac.delta_v}.")
+        from dgacrl.dgac.retrieval import make_similarity
+
+        make_similarity(self.dgac.similarity, sigma_s=self.dgac.sigma_s)  # unknown name / bad sigma_s
         self.profile.validate()
         self.cfgrl.validate()
         self.awr.validate()

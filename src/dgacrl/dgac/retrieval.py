@@ -153,8 +153,37 @@ def make_embedding(**_: object) -> Similarity:
     return Similarity("embedding", features, score)
 
 
+def relative_distance(rel_q: Tensor, mask_q: Tensor, rel_r: Tensor, mask_r: Tensor) -> Tensor:
+    """Distance (m) of hand-relative object positions: ``rel_q [B, Lz, 3]`` (object − wrist of hand 0) vs.
+    ``rel_r [B, k, Lz, 3]`` -> ``[B, k]``, mean over tokens real in both; ``+inf`` where the masks differ."""
+    both = (mask_q[:, None] & mask_r).to(rel_q.dtype)
+    d = ((rel_q[:, None] - rel_r).norm(dim=-1) * both).sum(-1) / both.sum(-1).clamp_min(1.0)
+    return d.masked_fill((mask_q[:, None] != mask_r).any(-1), float("inf"))
+
+
+def make_relative(sigma_s: float = 0.05, **_: object) -> Similarity:
+    """``"relative"``: ``exp(-d / sigma_s)`` with ``d`` the mean distance between the *hand-relative* object
+    positions of the two states. Invariant to where the scene sits on the table: with layouts randomized per
+    episode (as in simulation) it matches states at the same task stage — hand above the cube, cube held over
+    the box — across episodes, where ``"geometric"`` only matches states of nearly identical layouts."""
+    if sigma_s <= 0:
+        raise ValueError(f"sigma_s must be > 0 (metres), got {sigma_s}")
+
+    def features(td: TensorDictBase, value: nn.Module | None = None) -> TensorDictBase:
+        obj = td[keys.TOKENS][..., TOKEN_POSITION].float()
+        wrist = hand_positions(td[keys.WRIST].float())[..., 0, :]
+        return TensorDict({"rel": obj - wrist[..., None, :], "mask": td[keys.TOKEN_MASK].to(torch.bool)},
+                          batch_size=td.batch_size)
+
+    def score(q: TensorDictBase, r: TensorDictBase) -> Tensor:
+        return geometric_similarity(relative_distance(q["rel"], q["mask"], r["rel"], r["mask"]), sigma_s)
+
+    return Similarity("relative", features, score)
+
+
 #: name -> factory(**options) -> Similarity; add an entry to plug in another similarity.
-SIMILARITIES: dict[str, Callable[..., Similarity]] = {"geometric": make_geometric, "embedding": make_embedding}
+SIMILARITIES: dict[str, Callable[..., Similarity]] = {"geometric": make_geometric, "embedding": make_embedding,
+                                                      "relative": make_relative}
 
 
 def make_similarity(name: str, **options: object) -> Similarity:
