@@ -87,7 +87,7 @@ def test_embedding_similarity_uses_the_value_feature(models, data):
     assert torch.all((emb.score(f, f[torch.tensor([[1], [2], [3], [4], [0]])]) <= 1))
     with pytest.raises(ValueError, match="state_embedding"):
         emb.features(succ[:2], None)
-    with pytest.raises(ValueError, match="valid: \\['embedding', 'geometric'\\]"):
+    with pytest.raises(ValueError, match="valid: \\['embedding', 'geometric', 'relative'\\]"):
         R.make_similarity("cosine")
 
 
