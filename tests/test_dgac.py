@@ -84,7 +84,7 @@ def test_embedding_similarity_uses_the_value_feature(models, data):
     f = emb.features(succ[:5], models["value"])
     assert f["embedding"].shape == (5, models["value"].cfg.width)
     torch.testing.assert_close(emb.score(f, f[:, None]), torch.ones(5, 1))
-    assert torch.all((emb.score(f, f[torch.tensor([[1], [2], [3], [4], [0]])]) <= 1))
+    assert torch.all(emb.score(f, f[torch.tensor([[1], [2], [3], [4], [0]])]) <= 1)
     with pytest.raises(ValueError, match="state_embedding"):
         emb.features(succ[:2], None)
     with pytest.raises(ValueError, match="valid: \\['embedding', 'geometric', 'relative'\\]"):

@@ -49,7 +49,8 @@ def test_presets_load_and_paper_sizes() -> None:
     for sub in (paper.policy, paper.dynamics):
         assert (sub.layers, sub.heads, sub.width) == (16, 12, 384)
     assert (paper.value.layers, paper.value.heads, paper.value.width) == (8, 8, 384)
-    assert paper.dynamics.visual_weight == 100.0 and cpu.dynamics.visual_weight == 100.0
+    assert paper.dynamics.visual_weight == 100.0  # paper; the cpu preset uses 1 (docs/deviations.md)
+    assert cpu.dynamics.visual_weight == 1.0
     assert cpu.policy.width < paper.policy.width and cpu.policy.layers < paper.policy.layers
     assert cpu.to_dict()["policy"]["layers"] == cpu.policy.layers
 

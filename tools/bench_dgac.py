@@ -1,14 +1,16 @@
 """Throughput of DGAC (corrected failed states per second) at a model preset, and the effect of Euler steps.
 
     OMP_NUM_THREADS=2 python tools/bench_dgac.py [--preset cpu] [--bank 2000] [--states 64] [--batch 32]
-        [--single 8] [--candidates 16] [--steps 10/10,5/2,3/1,2/1] [--bf16] [--threads 2]
+        [--single 8] [--candidates 16] [--steps 10/10,5/2,5/1,3/1,2/1] [--bf16] [--threads 2] [--reps 2]
         [--bundle models.pt --episodes DIR]      # trained models + recorded episodes instead of synthetic
 
 For each ``policy_steps/dynamics_steps`` pair it prints failed states corrected per second with the states
-batched (``--batch`` per chunk, ``N`` candidates each) and one at a time, their ratio, where the time of a
-batched chunk goes (policy sampling of the composed field, dynamics prediction, value scoring), and how far
-the result is from 10/10 steps with the same noise: the RMS distance (m) of the candidates' wrist positions,
-and for fixed candidates the rank correlation of the predicted values and the agreement of the argmax.
+batched (``--batch`` per chunk, ``N`` candidates each) and one at a time (best of ``--reps``), their ratio,
+the mean predicted value gain of the selected candidates, where the time of a batched chunk goes (policy
+sampling of the composed field, dynamics prediction, value scoring), and how far the result is from 10/10
+steps with the same noise: the RMS distance (m) of the candidates' wrist positions, and for fixed candidates
+the rank correlation of the predicted values and the agreement of the argmax (with a noise floor: 10 steps
+with another dynamics noise).
 Every state is made recoverable (``delta_v = inf, delta_s = 0``) so every state is corrected. Synthetic
 data and untrained (randomized) weights give valid timings; the fidelity numbers only mean something with
 ``--bundle``.
@@ -66,14 +68,17 @@ def transform(models, succ, **cfg) -> DGACTransform:
                          DGACConfig(delta_v=float("inf"), delta_s=0.0, **cfg)).set_reference(succ)
 
 
-def states_per_s(dgac: DGACTransform, fail) -> float:
+def states_per_s(dgac: DGACTransform, fail, reps: int = 1) -> tuple[float, float]:
+    """(failed states corrected per second, best of ``reps``; mean predicted value gain of the selection)."""
     dgac(fail[:2].clone())  # warm-up (allocator, first-call overheads)
-    dgac.reset_stats()
-    t0 = time.perf_counter()
-    out = dgac(fail.clone())
-    dt = time.perf_counter() - t0
+    best = 0.0
+    for _ in range(reps):
+        dgac.manual_seed(dgac.cfg.seed)
+        t0 = time.perf_counter()
+        out = dgac(fail.clone())
+        best = max(best, len(fail) / (time.perf_counter() - t0))
     assert bool(out[keys.REPAIRED].all())
-    return len(fail) / dt
+    return best, float(out[keys.VALUE_GAIN].mean())
 
 
 @torch.no_grad()
@@ -119,10 +124,15 @@ def fidelity(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int, 
     spread = float((a_ref - a_ref.mean(1, keepdim=True))[..., pos].reshape(-1, 2, 3).norm(dim=-1).square().mean()
                    .sqrt())
     v_ref = C.score_candidates(dyn, val, fail, a_ref, noise.eps_z, noise.eps_p, ref_steps[1])
+    other = C.draw_noise(torch.Generator().manual_seed(2), len(fail), n, (pol.horizon, pol.action_dim),
+                         (dyn.Lz, dyn.D), (dyn.Lp, dyn.Hp))  # floor: another dynamics noise at ref_steps
+    v_other = C.score_candidates(dyn, val, fail, a_ref, other.eps_z, other.eps_p, ref_steps[1])
     with dgac._autocast():
         v = C.score_candidates(dyn, val, fail, a_ref, noise.eps_z, noise.eps_p, steps[1])
     return {"rms_m": rms, "spread_m": spread, "spearman": spearman(v, v_ref),
-            "argmax_agree": float((v.argmax(1) == v_ref.argmax(1)).float().mean())}
+            "argmax_agree": float((v.argmax(1) == v_ref.argmax(1)).float().mean()),
+            "floor_spearman": spearman(v_other, v_ref),
+            "floor_argmax": float((v_other.argmax(1) == v_ref.argmax(1)).float().mean())}
 
 
 def main() -> None:
@@ -133,12 +143,13 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32, help="failed states per chunk (DGACConfig.batch_size)")
     ap.add_argument("--single", type=int, default=8, help="failed states for the one-at-a-time measurement")
     ap.add_argument("--candidates", type=int, default=16, help="N")
-    ap.add_argument("--steps", default="10/10,5/2,3/1,2/1", help="policy_steps/dynamics_steps pairs")
+    ap.add_argument("--steps", default="10/10,5/2,5/1,3/1,2/1", help="policy_steps/dynamics_steps pairs")
     ap.add_argument("--bf16", action="store_true", help="also measure bfloat16 autocast")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--indicator", type=int, default=None, help="I of both contexts (default 1; bundle: its I)")
     ap.add_argument("--bundle", default=None, help="a models.pt bundle (train/bundle.py)")
     ap.add_argument("--episodes", default=None, help="episode directory for --bundle (success flags split it)")
+    ap.add_argument("--reps", type=int, default=2, help="timed repetitions; the best is reported (shared CPUs)")
     ap.add_argument("--no-fidelity", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -154,23 +165,30 @@ def main() -> None:
           f"N={args.candidates} bank M={len(succ)} failed={len(fail)} batch={args.batch} "
           f"load(1 min)={load:.2f} on {os.cpu_count()} cores")
     header = (f"{'steps P/D':>9} {'dtype':>5} | {'batched st/s':>12} {'single st/s':>11} {'speedup':>7} | "
-              f"{'policy ms':>9} {'dyn ms':>7} {'value ms':>8} (per chunk of {args.batch})")
+              f"{'policy ms':>9} {'dyn ms':>7} {'value ms':>8} (chunk of {args.batch}) | gain")
     if not args.no_fidelity:
         header += " | rms vs 10 (m) [spread]  rho(V)  argmax=="
     print(header)
+    floor = None
     for bf16 in (False, True) if args.bf16 else (False,):
         for P, D in pairs:
-            kw = dict(n_candidates=args.candidates, policy_steps=P, dynamics_steps=D, bf16=bf16, indicator=indicator)
-            batched = states_per_s(transform(models, succ, batch_size=args.batch, **kw), fail)
-            single = states_per_s(transform(models, succ, batch_size=1, **kw), fail[: args.single])
+            kw = {"n_candidates": args.candidates, "policy_steps": P, "dynamics_steps": D, "bf16": bf16,
+                  "indicator": indicator}
+            batched, gain = states_per_s(transform(models, succ, batch_size=args.batch, **kw), fail, args.reps)
+            single, _ = states_per_s(transform(models, succ, batch_size=1, **kw), fail[: args.single], args.reps)
             dgac = transform(models, succ, batch_size=args.batch, **kw)
             t = breakdown(models, dgac, fail[: args.batch], (P, D), args.candidates)
             line = (f"{P:>5}/{D:<3} {'bf16' if bf16 else 'fp32':>5} | {batched:12.1f} {single:11.1f} "
-                    f"{batched / single:6.1f}x | {t[0] * 1e3:9.0f} {t[1] * 1e3:7.0f} {t[2] * 1e3:8.0f}")
+                    f"{batched / single:6.1f}x | {t[0] * 1e3:9.0f} {t[1] * 1e3:7.0f} {t[2] * 1e3:8.0f} | {gain:+.3f}")
             if not args.no_fidelity:
-                f = fidelity(models, dgac, fail[: min(16, len(fail))], (P, D), args.candidates)
+                f = fidelity(models, dgac, fail[: min(32, len(fail))], (P, D), args.candidates)
                 line += f" | {f['rms_m']:.4f} [{f['spread_m']:.4f}]  {f['spearman']:6.3f}  {f['argmax_agree']:.2f}"
+                floor = floor or f
             print(line, flush=True)
+    if floor is not None:
+        print(f"noise floor: 10/10 vs 10/10 with another dynamics noise: rho(V) {floor['floor_spearman']:.3f}, "
+              f"argmax== {floor['floor_argmax']:.2f}; spread = RMS distance of a candidate from its state's "
+              "candidate mean (m)")
 
 
 if __name__ == "__main__":

@@ -15,13 +15,13 @@ from dgacrl.dgac.selection import SELECTIONS, TRANSFORM_MODES, valid_selections
 from dgacrl.dgac.transform import EMPTY_BANK, DGACConfig, DGACTransform
 
 __all__ = [
-    "DGACConfig",
-    "DGACTransform",
     "EMPTY_BANK",
     "SELECTIONS",
     "SIMILARITIES",
-    "Similarity",
     "TRANSFORM_MODES",
+    "DGACConfig",
+    "DGACTransform",
+    "Similarity",
     "make_similarity",
     "recoverable",
     "retrieve",

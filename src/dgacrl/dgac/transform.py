@@ -54,7 +54,8 @@ class DGACConfig:
     thresholds (``V`` lies in [-1, 1]; with ``"geometric"`` similarity ``sim >= delta_s`` means a scene distance
     ``d <= -sigma_s ln(delta_s)``, 6.0 cm at the defaults); ``w_low``, ``w_high`` the range of ``w_n``
     (paper U(0.1, 1)); ``indicator`` the I of both contexts ``h_t`` and ``h~_t``; ``policy_steps`` /
-    ``dynamics_steps`` Euler steps inside DGAC (None: the model's ``flow_steps``); ``batch_size`` failed
+    ``dynamics_steps`` Euler steps inside DGAC (None: the model's ``flow_steps``; 5 / 1 keep the candidates
+    within ~1.6 cm of 10-step ones and rank as well as 10 dynamics steps, docs/dgac.md); ``batch_size`` failed
     states per chunk (``batch_size * n_candidates`` rows per forward); ``bf16`` runs the networks under
     bfloat16 autocast; ``seed`` seeds the transform's generator.
     """
@@ -68,7 +69,7 @@ class DGACConfig:
     selection: str = "max"
     indicator: int = 1
     policy_steps: int | None = 5
-    dynamics_steps: int | None = 2
+    dynamics_steps: int | None = 1
     batch_size: int = 32
     similarity: str = "geometric"
     sigma_s: float = 0.05
@@ -298,4 +299,4 @@ class DGACTransform(Transform):
                 f"delta_v={c.delta_v}, delta_s={c.delta_s}, similarity={c.similarity!r}, bank={self.bank_size})")
 
 
-__all__ = ["DGACConfig", "DGACTransform", "EMPTY_BANK", "build_reference_bank"]
+__all__ = ["EMPTY_BANK", "DGACConfig", "DGACTransform", "build_reference_bank"]
