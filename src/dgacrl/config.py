@@ -286,17 +286,6 @@ class AWRSchema:
 
 
 @dataclass
-class LoopTrainerSchema:
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    grad_clip: float = 1.0
-    log_every: int = 25
-    checkpoint_every: int = 100
-    val_every: int = 1_000_000
-    batch_size: int = 32  # set from the profile
-
-
-@dataclass
 class ImproveConfig:
     """The self-improvement pipeline (one task, robot, method, seed)."""
 
@@ -315,7 +304,7 @@ class ImproveConfig:
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
     awr: AWRSchema = field(default_factory=AWRSchema)
-    trainer: LoopTrainerSchema = field(default_factory=LoopTrainerSchema)
+    trainer: TrainerSchema = field(default_factory=TrainerSchema)  # max_steps: set per stage by the profile
     model: Any = None
 
     def validate(self) -> "ImproveConfig":
