@@ -25,9 +25,10 @@ dgac:
   delta_s: 0.3         # sim >= 0.3 <=> hand-relative scene distance <= 6 cm at sigma_s = 0.05
   similarity: relative # hand-relative object positions (layouts are randomized per episode); or geometric
   sigma_s: 0.05
-  policy_steps: 5
-  dynamics_steps: 2
+  policy_steps: 5      # Euler steps inside DGAC (docs/dgac.md: 1 dynamics step ranks as well as 10)
+  dynamics_steps: 1
   batch_size: 32
+  bf16: false          # bfloat16 autocast (needs bf16 hardware): 3/1 steps + bf16 = 46 states/s on 2 threads
 cfgrl:
   percentile: 70.0    # paper: epsilon = 70th percentile of the advantages
   p_uncond: 0.1       # indicator dropout (trains the unconditional branch)

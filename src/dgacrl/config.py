@@ -257,10 +257,11 @@ class DGACSchema:
     delta_v: float = 0.3
     delta_s: float = 0.3
     policy_steps: int = 5
-    dynamics_steps: int = 2
+    dynamics_steps: int = 1
     batch_size: int = 32
     similarity: str = "relative"
     sigma_s: float = 0.05
+    bf16: bool = False
 
 
 @dataclass

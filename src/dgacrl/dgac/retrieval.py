@@ -16,6 +16,8 @@ gathered reference features ``[B, k]`` -> ``sim [B, k]`` in ``[0, 1]``:
 - ``"geometric"`` (default): ``sim = exp(-d / sigma_s)`` with ``d`` = mean distance (m) between
   corresponding object-token positions (``tokens[..., :3]``, real tokens only) + mean wrist-position
   distance over the two hand slots; ``sim = 1`` for identical states, ``0`` if the token masks differ.
+- ``"relative"``: the same kernel over *hand-relative* object positions (object - wrist of hand 0), invariant
+  to where the scene sits on the table (layouts randomized per episode).
 - ``"embedding"``: cosine similarity (clamped to ``[0, 1]``) of the value model's pooled state feature
   (``ValueModel.state_embedding``), a learned "same situation" measure.
 """

@@ -89,7 +89,7 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     transform = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig(
         n_candidates=d.n_candidates, top_k=d.top_k, delta_v=d.delta_v, delta_s=d.delta_s, selection=method.repair,
         policy_steps=d.policy_steps, dynamics_steps=d.dynamics_steps, batch_size=d.batch_size,
-        similarity=d.similarity, sigma_s=d.sigma_s, seed=cfg.seed))
+        similarity=d.similarity, sigma_s=d.sigma_s, bf16=d.bf16, seed=cfg.seed))
     transform.set_reference(all_set.__getitems__(reference))
     t0 = time.perf_counter()
     outs = [transform(all_set.__getitems__(chunk)) for chunk in failed.split(d.batch_size)]
