@@ -328,6 +328,7 @@ class ImproveConfig:
         from dgacrl.dgac.retrieval import make_similarity
 
         make_similarity(self.dgac.similarity, sigma_s=self.dgac.sigma_s)  # unknown name / bad sigma_s
+        self.trainer.validate()
         self.profile.validate()
         self.cfgrl.validate()
         self.awr.validate()
