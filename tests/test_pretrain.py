@@ -1,7 +1,6 @@
 """Pretraining chain end to end on a tiny corpus: CLI, metrics.json, resume, bundle, bad input."""
 
 import json
-import os
 
 import pytest
 import torch

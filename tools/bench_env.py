@@ -14,7 +14,6 @@ import argparse
 import time
 
 import mujoco
-import numpy as np
 
 
 def bench_pair(task: str, embodiment: str, episodes: int, seed: int = 0) -> dict:

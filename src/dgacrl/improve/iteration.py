@@ -172,8 +172,9 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
             log(f"iter{k}: DGAC {dgac_stats}")
         labels = extraction_labels(cfg, method, models, all_set, relabels)
         torch.save({"labels": labels, "relabels": relabels, "dgac": dgac_stats}, labels_path)
-    saved = torch.load(labels_path, weights_only=False)
-    labels, relabels, dgac_stats = saved["labels"], saved["relabels"], saved["dgac"]
+    else:  # resumed: the labels of the interrupted run
+        saved = torch.load(labels_path, weights_only=False)
+        labels, relabels, dgac_stats = saved["labels"], saved["relabels"], saved["dgac"]
 
     N = len(all_set)
     chunk = relabeled = None

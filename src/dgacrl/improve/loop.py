@@ -16,7 +16,6 @@ Every stage writes its artifacts under ``out`` and is skipped when they exist, s
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import time
@@ -27,8 +26,8 @@ import torch
 
 from dgacrl import keys
 from dgacrl.config import ImproveConfig
-from dgacrl.data.windows import EpisodeWindows, LabeledWindows
-from dgacrl.improve.methods import Method, get_method
+from dgacrl.data.windows import EpisodeWindows
+from dgacrl.improve.methods import get_method
 from dgacrl.improve.rollouts import EVAL_SEED_BASE, make_actor, record
 from dgacrl.train.bundle import load_bundle, save_bundle
 from dgacrl.train.module import LossWeights
