@@ -300,9 +300,10 @@ def test_relative_similarity_ignores_where_the_scene_is():
 
     from dgacrl import keys
     from dgacrl.dgac.retrieval import make_similarity
+    from dgacrl.envs.observation import TOKEN_DIM
 
     sim = make_similarity("relative", sigma_s=0.05)
-    tokens = torch.zeros(1, 3, 29)
+    tokens = torch.zeros(1, 3, TOKEN_DIM)
     tokens[0, 0, :3] = torch.tensor([0.5, 0.1, 0.02])
     tokens[0, 1, :3] = torch.tensor([0.4, -0.2, 0.0])
     mask = torch.tensor([[True, True, False]])

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from dgacrl import keys
+from dgacrl.envs.observation import TOKEN_DIM
 from dgacrl.cli import main
 from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig, parse_mixture
 from dgacrl.data.episode import EpisodeFormatError, list_episodes, load_episode, validate_tensordict
@@ -38,7 +39,7 @@ def test_recorded_episodes_are_valid_and_follow_the_reward_convention(corpus):
         td, meta = load_episode(p)
         T = meta["length"]
         assert T >= 2 and td.batch_size == torch.Size([T])
-        assert td[keys.TOKENS].shape == (T, 8, 29) and td[keys.TRACKS].shape == (T, 64, 3)
+        assert td[keys.TOKENS].shape == (T, 8, TOKEN_DIM) and td[keys.TRACKS].shape == (T, 64, 3)
         assert td[keys.ACTION].shape == (T, 20) and td[keys.WRIST].shape == (T, 20)
         assert torch.equal(td[keys.ACTION][-1], td[keys.ACTION][-2])  # last frame repeats the action
         r = td[keys.REWARD]

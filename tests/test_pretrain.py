@@ -63,7 +63,7 @@ def test_bundle_errors(tmp_path):
 def test_bundle_dims_mismatch(corpus, tmp_path):
     out = tmp_path / "run"
     _pretrain(corpus, out, 2, extra=["metrics.policy_episodes=0"])
-    with pytest.raises(BundleError, match="trained with D=29 but the data has D=768"):
+    with pytest.raises(BundleError, match="trained with D=45 but the data has D=768"):
         load_bundle(out / "models.pt", expect_dims={"D": 768})
 
 

@@ -8,6 +8,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from dgacrl import keys
+from dgacrl.envs.observation import TOKEN_DIM
 from dgacrl.envs import make_torchrl_env
 from tests.helpers import make_hand_box
 
@@ -24,7 +25,7 @@ def test_specs_pass_check_env_specs(embodiment):
     env = make_torchrl_env("box", embodiment, seed=0)
     check_env_specs(env)
     td = env.rollout(4)
-    assert td[keys.NEXT, keys.TOKENS].shape == (4, 8, 29)
+    assert td[keys.NEXT, keys.TOKENS].shape == (4, 8, TOKEN_DIM)
     assert td[keys.NEXT, keys.POINTS].shape == (4, 64, 15, 3)
     assert td[keys.NEXT, keys.SUCCESS].dtype == torch.bool
     env.close()

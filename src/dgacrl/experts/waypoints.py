@@ -17,13 +17,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from dgacrl import keys
 from dgacrl.envs.embodiments.base import top_down_rotation
-from dgacrl.geometry import pack_action_np, pack_hand_np
+from dgacrl.geometry import matrix_from_rot6d_np, pack_action_np, pack_hand_np
 
-#: waypoint function: observation -> (position [3], yaw or None to keep the current yaw, closure)
-WaypointFn = Callable[[dict], tuple[np.ndarray, "float | None", float]]
+#: waypoint function: observation -> (position [3], orientation, closure). The orientation is a yaw
+#: (rad) of a top-down grasp frame, a full grasp-frame rotation matrix [3, 3] (side grasps, e.g. into a
+#: microwave), or None to keep the current orientation.
+WaypointFn = Callable[[dict], tuple[np.ndarray, "float | np.ndarray | None", float]]
+#: largest commanded rotation per control step (rad)
+MAX_TURN = 0.25
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,7 @@ class WaypointExpert:
         self._steps_in_phase = 0
         self._cmd_pos: np.ndarray | None = None
         self._cmd_yaw = 0.0
+        self._cmd_rot: np.ndarray | None = None  # set while commanding a non-top-down orientation
 
     @property
     def done(self) -> bool:
@@ -102,13 +108,13 @@ class WaypointExpert:
             self._cmd_pos = wrist[0:3].copy()
             self._cmd_yaw = float(np.arctan2(wrist[4], wrist[3]))
         phase = self.phases[min(self.phase, len(self.phases) - 1)]
-        target, yaw, closure = self._target(obs, min(self.phase, len(self.phases) - 1))
+        target, orient, closure = self._target(obs, min(self.phase, len(self.phases) - 1))
         # Phase transition on the measured wrist.
         if not self.done:
             self._steps_in_phase += 1
             reached = np.linalg.norm(wrist[0:3] - target) < phase.tol
             if phase.yaw_tol is not None:
-                reached = reached and abs(_wrap(yaw - float(np.arctan2(wrist[4], wrist[3])))) < phase.yaw_tol
+                reached = reached and _angle_to(orient, wrist) < phase.yaw_tol
             if (reached and self._steps_in_phase >= self._holds[self.phase]) or \
                     self._steps_in_phase >= phase.timeout:
                 self.phase += 1
@@ -119,17 +125,46 @@ class WaypointExpert:
         if dist > phase.max_step:
             delta *= phase.max_step / dist
         self._cmd_pos = self._cmd_pos + delta
-        dyaw = np.clip(_wrap(yaw - self._cmd_yaw), -0.25, 0.25)
-        self._cmd_yaw += dyaw
         jitter = self.rng.normal(0, self.noise * self.noise_model.jitter_std, 3)
-        hand = pack_hand_np(self._cmd_pos + jitter, top_down_rotation(self._cmd_yaw), closure)
+        hand = pack_hand_np(self._cmd_pos + jitter, self._turn(orient), closure)
         return pack_action_np([hand]).astype(np.float32)
 
+    def _turn(self, orient: "float | np.ndarray") -> np.ndarray:
+        """Step the commanded orientation towards ``orient`` (a top-down yaw or a rotation [3, 3]) by at
+        most ``MAX_TURN`` rad; returns the commanded rotation [3, 3]."""
+        if np.ndim(orient) == 0 and self._cmd_rot is None:  # top-down: turn about world z
+            self._cmd_yaw += np.clip(_wrap(float(orient) - self._cmd_yaw), -MAX_TURN, MAX_TURN)
+            return top_down_rotation(self._cmd_yaw)
+        current = top_down_rotation(self._cmd_yaw) if self._cmd_rot is None else self._cmd_rot
+        target = top_down_rotation(float(orient)) if np.ndim(orient) == 0 else np.asarray(orient, float)
+        rel = Rotation.from_matrix(target @ current.T).as_rotvec()
+        angle = float(np.linalg.norm(rel))
+        step = rel if angle <= MAX_TURN else rel * (MAX_TURN / angle)
+        rot = Rotation.from_rotvec(step).as_matrix() @ current
+        if np.ndim(orient) == 0 and angle <= MAX_TURN:  # back to top-down: resume the yaw path
+            self._cmd_rot, self._cmd_yaw = None, float(orient)
+            return top_down_rotation(self._cmd_yaw)
+        self._cmd_rot = rot
+        return rot
+
     def _target(self, obs: dict, i: int) -> tuple[np.ndarray, float, float]:
-        pos, yaw, closure = self.phases[i].waypoint(obs)
+        pos, orient, closure = self.phases[i].waypoint(obs)
         off_pos, off_yaw = self._offsets[i]
-        yaw = self._cmd_yaw if yaw is None else yaw + off_yaw
-        return np.asarray(pos, dtype=np.float64) + off_pos, yaw, closure
+        if orient is None:
+            orient = self._cmd_yaw if self._cmd_rot is None else self._cmd_rot
+        elif np.ndim(orient) == 0:
+            orient = float(orient) + off_yaw
+        else:  # the persistent yaw offset turns a full rotation about world z
+            orient = Rotation.from_rotvec([0.0, 0.0, off_yaw]).as_matrix() @ np.asarray(orient, float)
+        return np.asarray(pos, dtype=np.float64) + off_pos, orient, closure
+
+
+def _angle_to(orient: "float | np.ndarray", wrist: np.ndarray) -> float:
+    """Angle (rad) between a target orientation (top-down yaw or rotation [3, 3]) and the measured one."""
+    if np.ndim(orient) == 0:
+        return abs(_wrap(float(orient) - float(np.arctan2(wrist[4], wrist[3]))))
+    measured = matrix_from_rot6d_np(wrist[3:9])
+    return float(np.linalg.norm(Rotation.from_matrix(np.asarray(orient) @ measured.T).as_rotvec()))
 
 
 def _wrap(angle: float) -> float:

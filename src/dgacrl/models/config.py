@@ -39,7 +39,7 @@ class DataShapes:
     instruction embedding (``instruction_id``), ``lang_dim`` > 0 a projected sentence embedding (``lang``).
     """
 
-    token_dim: int = 29  # D
+    token_dim: int = 45  # D
     max_tokens: int = 8  # Lz
     n_points: int = 64  # Lp
     history: int = 15  # H'
