@@ -131,6 +131,7 @@ class ManipulationEnv(gym.Env):
             info = self._info(False, 0, clipped, True)
             return self._observation(), 0.0, True, False, info
 
+        self.task.after_step(self.model, self.data, self.embodiment)
         self.observer.step(self.data, self.np_random)
         status = self.task.evaluate(self.model, self.data, self.embodiment)
         terminated = status.success

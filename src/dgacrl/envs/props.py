@@ -7,6 +7,7 @@ optional articulation joint, and points sampled on its geom surfaces for the poi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -32,6 +33,9 @@ class Prop:
     half_extent: tuple[float, float, float]
     joint: str | None = None
     joint_range: tuple[float, float] = (0.0, 1.0)
+    #: task-defined state in [0, 1] for props without a joint (e.g. the cleared fraction of a stain);
+    #: ``data -> float``; used instead of the joint when set
+    state_fn: Callable[[mujoco.MjData], float] | None = field(default=None, repr=False)
     # filled by ``bind``
     body_id: int = field(default=-1, init=False)
     joint_qadr: int = field(default=-1, init=False)
@@ -56,7 +60,9 @@ class Prop:
         self.local_points = sample_body_surface(model, self.body_id, n_points, rng)
 
     def articulation(self, data: mujoco.MjData) -> float:
-        """Articulation state normalized to [0, 1] over the joint range (0 when not articulated)."""
+        """Articulation state in [0, 1]: ``state_fn`` if set, else the joint over its range, else 0."""
+        if self.state_fn is not None:
+            return float(np.clip(self.state_fn(data), 0.0, 1.0))
         if self.joint is None:
             return 0.0
         lo, hi = self.joint_range

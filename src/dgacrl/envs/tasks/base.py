@@ -47,6 +47,10 @@ class Task(ABC):
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
         """Randomize the initial state (paper Appendix "Initial state")."""
 
+    def after_step(self, model: mujoco.MjModel, data: mujoco.MjData, embodiment: Embodiment) -> None:
+        """Advance task state that is not physics (e.g. stain patches cleared by contact, a latched
+        failure); called once per control step, after the physics substeps and before ``evaluate``."""
+
     @abstractmethod
     def evaluate(self, model: mujoco.MjModel, data: mujoco.MjData, embodiment: Embodiment) -> TaskStatus:
         """Subgoal index and success criterion from the simulator state."""
