@@ -36,7 +36,21 @@ def test_expert_success_table(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "noise 0.0" in out and "noise 1.0" in out
     table = json.loads((tmp_path / "expert_success.json").read_text())["table"]
-    assert set(table["hand"]) == {"0.0", "1.0"} and table["hand"]["0.0"]["episodes"] == 2
+    assert set(table) == {"box"} and set(table["box"]) == {"hand"}
+    assert set(table["box"]["hand"]) == {"0.0", "1.0"} and table["box"]["hand"]["0.0"]["episodes"] == 2
+
+
+def test_expert_success_cells_and_errors():
+    from dgacrl.config import TASK_SUITE, ExpertSuccessConfig
+
+    assert ExpertSuccessConfig(tasks=["box"]).cells() == [("box", "franka"), ("box", "hand")]
+    suite = ExpertSuccessConfig(tasks=["suite"], embodiments=["hand"]).cells()
+    assert suite[0] == ("box", "hand") and all(e == "hand" for _, e in suite)
+    assert [t for t, _ in suite] == [t for t in TASK_SUITE if t in dict(suite)]
+    with pytest.raises(ValueError, match="Unknown task='nope'"):
+        ExpertSuccessConfig(tasks=["nope"]).validate()
+    with pytest.raises(ValueError, match="none of embodiments"):
+        ExpertSuccessConfig(tasks=["box"], embodiments=["stretch_x"]).validate()
 
 
 def test_bench_env_prints_ratio():

@@ -5,7 +5,9 @@ task evaluation + physics) and (2) the bare physics replays the recorded control
 ``mj_step(model, data, n_substeps)``. Both follow the same trajectory, so the ratio measures exactly
 what the env adds on top of the physics. Goal: ratio >= 0.5.
 
-    python tools/bench_env.py [--episodes 5] [--pairs box:franka box:hand]
+    python tools/bench_env.py [--episodes 5] [--pairs box:franka box:hand | suite]
+
+``--pairs suite`` benchmarks every (task, embodiment) pair of the paper's task suite.
 """
 
 from __future__ import annotations
@@ -68,11 +70,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--pairs", nargs="+", default=["box:franka", "box:hand"])
     args = parser.parse_args(argv)
-    rows = [bench_pair(*p.split(":"), episodes=args.episodes) for p in args.pairs]
-    print(f"{'env':<14}{'steps':>7}{'substeps':>9}{'env steps/s':>13}{'raw steps/s':>13}"
+    if args.pairs == ["suite"]:
+        from dgacrl.config import ExpertSuccessConfig
+
+        pairs = ExpertSuccessConfig(tasks=["suite"]).cells()
+    else:
+        pairs = [tuple(p.split(":")) for p in args.pairs]
+    rows = [bench_pair(task, emb, episodes=args.episodes) for task, emb in pairs]
+    print(f"{'env':<22}{'steps':>7}{'substeps':>9}{'env steps/s':>13}{'raw steps/s':>13}"
           f"{'raw mj_step/s':>15}{'ratio':>7}")
     for r in rows:
-        print(f"{r['pair']:<14}{r['steps']:>7}{r['n_substeps']:>9}{r['env_steps_per_s']:>13.0f}"
+        print(f"{r['pair']:<22}{r['steps']:>7}{r['n_substeps']:>9}{r['env_steps_per_s']:>13.0f}"
               f"{r['raw_steps_per_s']:>13.0f}{r['raw_mj_step_per_s']:>15.0f}{r['ratio']:>7.2f}")
     return rows
 

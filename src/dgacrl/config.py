@@ -40,19 +40,46 @@ class DemoConfig:
         return self
 
 
+#: the paper's task suite (Appendix "Manipulation Task Design Details"); ``tasks=[suite]`` selects it
+TASK_SUITE = ("box", "sweep", "socks", "kitchen", "microwave", "table", "basketball")
+
+
 @dataclass
 class ExpertSuccessConfig:
-    """Expert success table over embodiments × noise levels."""
+    """Expert success table over tasks × embodiments × noise levels.
 
-    task: str = "box"
-    embodiments: list[str] = field(default_factory=lambda: ["franka", "hand"])
+    ``tasks``: task names, or ``[suite]`` for every task of ``TASK_SUITE`` that is registered;
+    ``embodiments``: null = every embodiment each task runs on; a list restricts them (a task that runs
+    on none of them is an error).
+    """
+
+    tasks: list[str] = field(default_factory=lambda: ["box"])
+    embodiments: list[str] | None = None
     noise_levels: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 1.0])
     episodes: int = 50
     seed: int = 0
     out: str = "outputs/expert_success"
 
+    def cells(self) -> list[tuple[str, str]]:
+        """The (task, embodiment) pairs to run, in order."""
+        from dgacrl.envs.registry import TASKS
+
+        tasks = [t for t in TASK_SUITE if t in TASKS] if list(self.tasks) == ["suite"] else list(self.tasks)
+        pairs = []
+        for task in tasks:
+            if task not in TASKS:
+                raise ValueError(f"Unknown task={task!r} in tasks; choose from {sorted(TASKS)} or [suite].")
+            allowed = TASKS[task][1]
+            embs = allowed if self.embodiments is None else [e for e in self.embodiments if e in allowed]
+            if not embs:
+                raise ValueError(f"task={task!r} runs on {allowed}, none of embodiments={list(self.embodiments)}.")
+            pairs += [(task, e) for e in embs]
+        return pairs
+
     def validate(self) -> "ExpertSuccessConfig":
-        _check_embodiments(self.task, self.embodiments)
+        if not self.tasks:
+            raise ValueError("tasks is empty; name at least one task, e.g. tasks=[box], or tasks=[suite].")
+        self.cells()
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got episodes={self.episodes}.")
         if any(n < 0 for n in self.noise_levels) or not self.noise_levels:

@@ -59,24 +59,23 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 
 def run_expert_success(cfg: ExpertSuccessConfig) -> dict:
-    """Success table (embodiment × noise); printed and written to ``out/expert_success.json``."""
+    """Success table ((task, embodiment) × noise); printed and written to ``out/expert_success.json``
+    as ``table[task][embodiment][noise]``."""
     cfg.validate()
     os.makedirs(cfg.out, exist_ok=True)
-    table: dict[str, dict[str, dict]] = {}
-    for emb in cfg.embodiments:
-        table[emb] = {}
+    table: dict[str, dict[str, dict[str, dict]]] = {}
+    for task, emb in cfg.cells():
+        row = table.setdefault(task, {}).setdefault(emb, {})
         for noise in cfg.noise_levels:
-            stats = _evaluate_expert(cfg.task, emb, noise, cfg.episodes, cfg.seed, f"{emb} noise={noise}")
-            table[emb][str(noise)] = stats.as_dict()
-    header = f"{'embodiment':<12}" + "".join(f"{'noise ' + str(n):>22}" for n in cfg.noise_levels)
-    print(f"Expert success on {cfg.task}, {cfg.episodes} episodes per cell (seeds {cfg.seed}..), 95% Wilson CI")
-    print(header)
-    for emb, row in table.items():
-        cells = []
-        for n in cfg.noise_levels:
-            r = row[str(n)]
-            cells.append(f"{r['success_rate']:.0%} [{r['ci95'][0]:.0%},{r['ci95'][1]:.0%}]")
-        print(f"{emb:<12}" + "".join(f"{c:>22}" for c in cells))
+            row[str(noise)] = _evaluate_expert(task, emb, noise, cfg.episodes, cfg.seed,
+                                               f"{task}/{emb} noise={noise}").as_dict()
+    print(f"Expert success, {cfg.episodes} episodes per cell (seeds {cfg.seed}..), 95% Wilson CI")
+    print(f"{'task':<12}{'embodiment':<12}" + "".join(f"{'noise ' + str(n):>20}" for n in cfg.noise_levels))
+    for task, rows in table.items():
+        for emb, row in rows.items():
+            cells = [f"{r['success_rate']:.0%} [{r['ci95'][0]:.0%},{r['ci95'][1]:.0%}]"
+                     for r in (row[str(n)] for n in cfg.noise_levels)]
+            print(f"{task:<12}{emb:<12}" + "".join(f"{c:>20}" for c in cells))
     with open(os.path.join(cfg.out, "expert_success.json"), "w") as f:
-        json.dump({"task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "table": table}, f, indent=2)
+        json.dump({"episodes": cfg.episodes, "seed": cfg.seed, "table": table}, f, indent=2)
     return table
