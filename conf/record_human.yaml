@@ -8,7 +8,7 @@ defaults:
 out: ""
 episodes: 100
 seed: 0
-mixture: ["box:0.3", "push:0.2", "lift:0.15", "move:0.2", "push_box:0.15"]  # TASK[:WEIGHT]
+mixture: ["box:0.3", "push:0.2", "lift:0.15", "move:0.2", "push_box:0.15"]  # TASK[:WEIGHT]; [all] = every hand task
 rgb: false
 image_size: [96, 96]
 point_noise: 0.0

@@ -144,8 +144,23 @@ def test_mixture_and_config_errors():
         parse_mixture(["lift:x"])
     with pytest.raises(ValueError, match="lists 'box' twice"):
         parse_mixture(["box", "box:2"])
-    with pytest.raises(ValueError, match=r"unknown task\(s\) \['fly'\]; choose from \['box', 'lift'"):
+    with pytest.raises(ValueError, match=r"unknown task\(s\) \['fly'\]; choose from \[.*'box'.*'lift'"):
         RecordHumanConfig(out="x", mixture=["box", "fly"]).validate()
+    every = RecordHumanConfig(out="x", mixture=["all", "box:3"]).mixture_weights()
+    assert every["box"] == 3.0 and {"push", "lift", "move", "push_box"} <= set(every)
+    assert all(w == 1.0 for t, w in every.items() if t != "box")
+
+
+def test_humanize_turns_full_rotations_about_world_z():
+    spec = hr.EpisodeSpec(task="box", task_kwargs={}, seed=0, noise=0.0, speed=1.0, approach_yaw=np.pi / 2,
+                          approach_height=0.0)
+    side = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # grasp +z along world +x
+    phase = Phase("approach", lambda obs: (np.zeros(3), side, 0.0))
+    (turned,) = hr.humanize([phase], spec)
+    _, rot, _ = turned.waypoint({})
+    np.testing.assert_allclose(rot[:, 2], [0.0, 1.0, 0.0], atol=1e-12)  # approach now along world +y
+    (yawed,) = hr.humanize([Phase("approach", lambda obs: (np.zeros(3), 0.1, 0.0))], spec)
+    assert yawed.waypoint({})[1] == pytest.approx(0.1 + np.pi / 2)
     with pytest.raises(ValueError, match="variability.speed must be"):
         RecordHumanConfig(out="x", variability=HumanVariabilityConfig(speed=[1.3, 0.7])).validate()
 

@@ -224,8 +224,24 @@ class RecordHumanConfig:
         return self
 
     def mixture_weights(self) -> dict[str, float]:
-        """``mixture`` parsed into {task: weight}; raises ValueError naming a malformed entry."""
-        return parse_mixture(self.mixture)
+        """``mixture`` parsed into {task: weight}; raises ValueError naming a malformed entry.
+
+        The entry ``all[:W]`` stands for every task with a hand expert (each at weight W), so
+        ``mixture=[all]`` records every interaction family of the task suite (drawer, door, lid, button,
+        pick/place, wipe, sweep, drop, push) with one hand."""
+        from dgacrl.envs.registry import TASKS
+        from dgacrl.experts import EXPERTS
+
+        named = {str(e).partition(":")[0] for e in self.mixture}
+        entries = []
+        for entry in self.mixture:
+            name, _, weight = str(entry).partition(":")
+            if name == "all":
+                entries += [f"{t}:{weight}" if weight else t for t in sorted(EXPERTS)
+                            if t in TASKS and "hand" in TASKS[t][1] and t not in named]
+            else:
+                entries.append(entry)
+        return parse_mixture(entries)
 
 
 def parse_mixture(entries: list[str]) -> dict[str, float]:

@@ -85,7 +85,7 @@ def humanize(phases: list[Phase], spec: EpisodeSpec) -> list[Phase]:
         def waypoint(obs):
             pos, yaw, closure = fn(obs)
             pos = np.asarray(pos, dtype=np.float64) + np.array([0.0, 0.0, spec.approach_height])
-            return pos, None if yaw is None else yaw + spec.approach_yaw, closure
+            return pos, _turn_about_z(yaw, spec.approach_yaw), closure
         return waypoint
 
     for p in phases:
@@ -93,6 +93,16 @@ def humanize(phases: list[Phase], spec: EpisodeSpec) -> list[Phase]:
         waypoint = offset(p.waypoint) if p.name == "approach" else p.waypoint
         out.append(replace(p, waypoint=waypoint, max_step=p.max_step * spec.speed, hold=hold))
     return out
+
+
+def _turn_about_z(orient, angle: float):
+    """A waypoint orientation (None, top-down yaw, or rotation [3, 3]) turned by ``angle`` about world z."""
+    if orient is None:
+        return None
+    if np.ndim(orient) == 0:
+        return float(orient) + angle
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.asarray(orient, dtype=np.float64)
 
 
 def make_human_expert(env, spec: EpisodeSpec) -> WaypointExpert:
