@@ -16,6 +16,7 @@ pretrained: null      # a models.pt to start from (skips recording + pretraining
 cache: outputs/cache  # pretraining/adaptation artifacts shared by runs with the same settings
 eval_seed: 1000000    # first evaluation seed (all training/tuning seeds are below 1,000,000)
 guidance: 1.5         # CFG weight when deploying advantage-conditioned policies (1 = conditional only)
+policy_init: pretrained  # extraction starts from: pretrained (paper: same init every iteration) | previous
 execute: null         # actions played per sampled chunk (null: H // 2)
 threads: 1            # torch threads; >1 only on an otherwise idle machine (FACTS.md: oversubscription)
 dgac:

@@ -342,6 +342,9 @@ class ImproveConfig:
     cache: str = "outputs/cache"
     eval_seed: int = 1_000_000
     guidance: float = 1.5
+    #: policy extraction each iteration starts from "pretrained" (the human-pretrained policy, the paper's
+    #: "same initialization") or "previous" (the policy of the previous stage: BC, then iter k-1)
+    policy_init: str = "pretrained"
     execute: Any = None
     threads: int = 1
     profile: ProfileSchema = field(default_factory=ProfileSchema)
@@ -365,6 +368,8 @@ class ImproveConfig:
                              f"{EVAL_SEED_BASE}.")
         if self.guidance < 0:
             raise ValueError(f"guidance must be >= 0, got {self.guidance}.")
+        if self.policy_init not in ("pretrained", "previous"):
+            raise ValueError(f"policy_init must be 'pretrained' or 'previous', got {self.policy_init!r}.")
         if not 0 <= self.dgac.delta_s <= 1 or self.dgac.delta_v < 0:
             raise ValueError(f"dgac.delta_s must be in [0, 1] and dgac.delta_v >= 0, got {self.dgac.delta_s} and "
                              f"{self.dgac.delta_v}.")

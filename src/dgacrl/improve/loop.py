@@ -208,7 +208,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     config = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
-              "profile": asdict(cfg.profile), "model": cfg.model}
+              "profile": asdict(cfg.profile), "model": cfg.model, "policy_init": cfg.policy_init}
     stages = Stages(out, json.loads(json.dumps(config, default=str)))
     p, t_start = cfg.profile, time.perf_counter()
     base_seed = cfg.seed * SEED_STRIDE
@@ -273,7 +273,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
                 current, guidance = Path(done["bundle"]), done["guidance"]
                 continue
             t0 = time.perf_counter()
-            result = run_iteration(cfg, method, k, store, current, pretrained, out / name,
+            init = pretrained if cfg.policy_init == "pretrained" else current
+            result = run_iteration(cfg, method, k, store, current, init, out / name,
                                    seeds=list(range(base_seed + ROLLOUT_SEEDS + 1000 * k,
                                                     base_seed + ROLLOUT_SEEDS + 1000 * k + p.rollouts_per_iter)),
                                    guidance=guidance)

@@ -91,3 +91,12 @@ def top_down_rotation(yaw: float = 0.0) -> np.ndarray:
     z_axis = np.array([0.0, 0.0, -1.0])
     y_axis = np.cross(z_axis, x_axis)
     return np.stack([x_axis, y_axis, z_axis], axis=1)
+
+
+def front_rotation(roll: float = 0.0) -> np.ndarray:
+    """Grasp-frame rotation [3, 3] for a horizontal grasp approaching along world +x (into a microwave or a
+    drawer from the front): z = (1, 0, 0); at ``roll`` 0 the fingers open along world y (y = (0, -1, 0), as
+    in ``top_down_rotation(0)``), ``roll`` turns them about the approach axis."""
+    c, s = np.cos(roll), np.sin(roll)
+    rot_x = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return rot_x @ np.stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
