@@ -2,7 +2,7 @@
 
 - ``z_t`` (``keys.TOKENS``, ``[Lz, D]``): one *object token* per prop — position (3), orientation as
   continuous 6D (6), half-extent (3), category one-hot (``NUM_CATEGORIES``), articulation state (1) —
-  padded to a fixed ``Lz`` with ``keys.TOKEN_MASK``. It stands in for DINO tokens of the head camera.
+  padded to a fixed ``Lz`` with ``keys.TOKEN_MASK`` (False also for a prop absent this episode). It stands in for DINO tokens of the head camera.
 - ``P_t`` (``keys.POINTS``, ``[Lp, H', 3]``): world positions of ``Lp`` points sampled on the props'
   surfaces, over the last ``H'`` control steps (oldest first, ``[:, -1]`` is time t). The simulated
   tracker can add Gaussian noise and drop points (``keys.POINT_VISIBLE``); a dropped point keeps its
@@ -102,6 +102,8 @@ class WorldStateObserver:
         z = np.zeros((self.cfg.max_tokens, TOKEN_DIM), dtype=np.float32)
         mask = np.zeros(self.cfg.max_tokens, dtype=bool)
         for i, prop in enumerate(self.props):
+            if not prop.present:  # absent this episode: a zero token, masked out
+                continue
             rot = data.xmat[prop.body_id].reshape(3, 3)
             z[i, 0:3] = data.xpos[prop.body_id]
             z[i, 3:9] = rot6d_from_matrix_np(rot)

@@ -36,6 +36,9 @@ class Prop:
     #: task-defined state in [0, 1] for props without a joint (e.g. the cleared fraction of a stain);
     #: ``data -> float``; used instead of the joint when set
     state_fn: Callable[[mujoco.MjData], float] | None = field(default=None, repr=False)
+    #: whether the prop takes part in this episode (a task with a randomized object count parks the
+    #: others out of the scene and sets this False: their token is masked out, ``TOKEN_MASK`` False)
+    present: bool = field(default=True, init=False)
     # filled by ``bind``
     body_id: int = field(default=-1, init=False)
     joint_qadr: int = field(default=-1, init=False)
