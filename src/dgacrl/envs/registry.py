@@ -9,11 +9,18 @@ import gymnasium as gym
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.embodiments.franka import Franka
 from dgacrl.envs.embodiments.hand import Hand
+from dgacrl.envs.embodiments.stretch import Stretch
 from dgacrl.envs.manip_env import ManipulationEnv
 from dgacrl.envs.observation import ObservationConfig
 from dgacrl.envs.tasks.base import Task
+from dgacrl.envs.tasks.basketball import BasketballConfig, BasketballTask
 from dgacrl.envs.tasks.box import BoxConfig, BoxTask
 from dgacrl.envs.tasks.interactions import INTERACTIONS
+from dgacrl.envs.tasks.kitchen import KitchenConfig, KitchenTask
+from dgacrl.envs.tasks.microwave import MicrowaveConfig, MicrowaveTask
+from dgacrl.envs.tasks.socks import SocksConfig, SocksTask
+from dgacrl.envs.tasks.sweep import SweepConfig, SweepTask
+from dgacrl.envs.tasks.table import TableConfig, TableTask
 
 
 def _task_factory(task_cls: type[Task], cfg_cls: type) -> Callable[..., Task]:
@@ -28,10 +35,18 @@ TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
     # as direction="left" / region="center" come through task_kwargs
     **{name: (_task_factory(task_cls, cfg_cls), ("franka", "hand"))
        for name, (task_cls, cfg_cls) in INTERACTIONS.items()},
+    # the paper's task suite (Appendix "Manipulation Task Design Details"), each with its hand variant
+    "sweep": (_task_factory(SweepTask, SweepConfig), ("franka", "hand")),
+    "socks": (_task_factory(SocksTask, SocksConfig), ("stretch", "hand")),
+    "kitchen": (_task_factory(KitchenTask, KitchenConfig), ("stretch", "hand")),
+    "microwave": (_task_factory(MicrowaveTask, MicrowaveConfig), ("stretch", "hand")),
+    "table": (_task_factory(TableTask, TableConfig), ("stretch", "hand")),
+    "basketball": (_task_factory(BasketballTask, BasketballConfig), ("stretch", "hand")),
 }
 EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
     "franka": Franka,
     "hand": Hand,
+    "stretch": Stretch,
 }
 _ROBOT_NAMES = {"franka": "Franka", "hand": "Hand", "stretch": "Stretch"}
 

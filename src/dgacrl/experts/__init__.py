@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from dgacrl.experts.basketball import BasketballExpert
 from dgacrl.experts.box import BoxExpert
 from dgacrl.experts.interactions import LiftExpert, MoveExpert, PushBoxExpert, PushExpert
+from dgacrl.experts.kitchen import KitchenExpert
+from dgacrl.experts.microwave import MicrowaveExpert
+from dgacrl.experts.socks import SocksExpert
+from dgacrl.experts.sweep import SweepExpert
+from dgacrl.experts.table import TableExpert
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
 #: task name -> expert class ``(noise, seed, cfg)``; the task's config carries the instruction parameters
 EXPERTS = {"box": BoxExpert, "push": PushExpert, "lift": LiftExpert, "move": MoveExpert,
-           "push_box": PushBoxExpert}
+           "push_box": PushBoxExpert, "sweep": SweepExpert, "socks": SocksExpert, "kitchen": KitchenExpert,
+           "microwave": MicrowaveExpert, "table": TableExpert, "basketball": BasketballExpert}
 
 
 def make_expert(env, noise: float = 0.0, seed: int | None = None) -> WaypointExpert:
