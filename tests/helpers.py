@@ -51,3 +51,22 @@ def record_box_episodes(root, n: int, embodiment: str = "hand", noise: float = 0
         paths.append(save_episode(root, start_index + i, td, meta))
     env.close()
     return paths
+
+
+def expert_episode(env, expert, seed: int) -> dict:
+    """Run ``expert`` for one episode from ``env.reset(seed)``. Returns ``info`` and ``reward`` of the last
+    step, ``subgoals`` (the distinct ``info["subgoal"]`` values in the order they appeared), ``actions``
+    ``[T, 20]`` and ``phases`` (the expert's phase name at each action)."""
+    from dgacrl import keys
+
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    subgoals, actions, phases, done, reward = [int(info[keys.SUBGOAL])], [], [], False, 0.0
+    while not done:
+        phases.append(expert.phase_name)
+        actions.append(expert.act(obs))
+        obs, reward, term, trunc, info = env.step(actions[-1])
+        if int(info[keys.SUBGOAL]) != subgoals[-1]:
+            subgoals.append(int(info[keys.SUBGOAL]))
+        done = term or trunc
+    return {"info": info, "reward": reward, "subgoals": subgoals, "actions": np.array(actions), "phases": phases}

@@ -17,6 +17,7 @@ from dgacrl.envs.tasks.basketball import BALL, BasketballConfig
 from dgacrl.eval.rollout import evaluate
 from dgacrl.experts import make_expert
 from dgacrl.experts.basketball import BasketballExpert
+from tests.helpers import expert_episode
 
 REACH_LOW, REACH_HIGH = np.array([0.15, -0.28]), np.array([0.48, 0.28])  # Stretch reach (task contract)
 
@@ -133,16 +134,9 @@ def test_ball_rising_through_the_ring_or_falling_beside_it_does_not_count(env):
 def test_subgoals_advance_in_order():
     env = make_env("basketball", "hand")
     expert = make_expert(env, noise=0.0, seed=0)
-    obs, info = env.reset(seed=3)
-    expert.reset()
-    seen, done = [int(info[keys.SUBGOAL])], False
-    while not done:
-        obs, r, term, trunc, info = env.step(expert.act(obs))
-        if int(info[keys.SUBGOAL]) != seen[-1]:
-            seen.append(int(info[keys.SUBGOAL]))
-        done = term or trunc
-    assert info[keys.SUCCESS] and r == 1.0
-    assert seen == [0, 1, 2, 3, 4]
+    ep = expert_episode(env, expert, seed=3)
+    assert ep["info"][keys.SUCCESS] and ep["reward"] == 1.0
+    assert ep["subgoals"] == [0, 1, 2, 3, 4]
     env.close()
 
 

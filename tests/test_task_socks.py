@@ -17,7 +17,7 @@ from dgacrl.envs.tasks.socks import SOCKS, SocksConfig, SocksTask
 from dgacrl.eval.rollout import evaluate
 from dgacrl.experts import make_expert
 from dgacrl.experts.socks import SocksExpert
-from tests.helpers import pose_action
+from tests.helpers import expert_episode, pose_action
 
 # the Stretch's guaranteed reach (docs/stretch.md), which every prop and waypoint must respect
 REACH_LOW, REACH_HIGH = np.array([0.12, -0.3]), np.array([0.5, 0.3])
@@ -120,19 +120,10 @@ def test_success_needs_both_socks_in_the_closed_drawer(env):
 def test_expert_solves_on_the_hand_with_subgoals_in_order(env):
     expert = make_expert(env, noise=0.0, seed=0)
     assert isinstance(expert, SocksExpert)
-    obs, info = env.reset(seed=3)
-    expert.reset()
-    seen, done, targets = [int(info[keys.SUBGOAL])], False, []
-    while not done:
-        action = expert.act(obs)
-        targets.append(action[:3])
-        obs, reward, term, trunc, info = env.step(action)
-        if int(info[keys.SUBGOAL]) != seen[-1]:
-            seen.append(int(info[keys.SUBGOAL]))
-        done = term or trunc
-    assert info[keys.SUCCESS] and reward == 1.0
-    assert seen == [0, 1, 2, 3, 4, 5]
-    targets = np.array(targets)  # every wrist target lies in the Stretch's guaranteed reach
+    ep = expert_episode(env, expert, seed=3)
+    assert ep["info"][keys.SUCCESS] and ep["reward"] == 1.0
+    assert ep["subgoals"] == [0, 1, 2, 3, 4, 5]
+    targets = ep["actions"][:, :3]  # every wrist target lies in the Stretch's guaranteed reach
     assert np.all(targets[:, :2] >= REACH_LOW) and np.all(targets[:, :2] <= REACH_HIGH)
     assert np.all(targets[:, 2] <= 0.4)
     stats = evaluate(env, expert.act, episodes=2, seed=10, reset=expert.reset)

@@ -19,7 +19,7 @@ from dgacrl.envs.tasks.table import SPONGE, TableConfig, TableTask
 from dgacrl.eval.rollout import evaluate
 from dgacrl.experts import make_expert
 from dgacrl.experts.table import TableExpert
-from tests.helpers import pose_action
+from tests.helpers import expert_episode, pose_action
 
 REACH_LOW, REACH_HIGH = np.array([0.12, -0.3]), np.array([0.5, 0.3])  # Stretch reach (docs/stretch.md)
 
@@ -124,19 +124,10 @@ def test_success_needs_a_clean_table_and_the_sponge_put_back(env):
 def test_expert_solves_on_the_hand_with_subgoals_in_order(env):
     expert = make_expert(env, noise=0.0, seed=0)
     assert isinstance(expert, TableExpert)
-    obs, info = env.reset(seed=1)
-    expert.reset()
-    seen, done, targets = [int(info[keys.SUBGOAL])], False, []
-    while not done:
-        action = expert.act(obs)
-        targets.append(action[:3])
-        obs, reward, term, trunc, info = env.step(action)
-        if int(info[keys.SUBGOAL]) != seen[-1]:
-            seen.append(int(info[keys.SUBGOAL]))
-        done = term or trunc
-    assert info[keys.SUCCESS] and reward == 1.0
-    assert seen == [0, 1, 2, 3, 4, 5]
-    targets = np.array(targets)  # every wrist target lies in the Stretch's guaranteed reach
+    ep = expert_episode(env, expert, seed=1)
+    assert ep["info"][keys.SUCCESS] and ep["reward"] == 1.0
+    assert ep["subgoals"] == [0, 1, 2, 3, 4, 5]
+    targets = ep["actions"][:, :3]  # every wrist target lies in the Stretch's guaranteed reach
     assert np.all(targets[:, :2] >= REACH_LOW) and np.all(targets[:, :2] <= REACH_HIGH)
     assert np.all(targets[:, 2] <= 0.4)
     assert env.task.cleared_fraction >= env.task.cfg.success_fraction
