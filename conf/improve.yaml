@@ -13,6 +13,8 @@ method: dgac          # bc | awr | recap | dgac | v1..v5 (dgacrl/improve/methods
 seed: 0
 out: ${hydra:runtime.output_dir}
 pretrained: null      # a models.pt to start from (skips recording + pretraining)
+human_mixture: null   # human-video corpus "TASK[:W]" entries (record-human's mixture); [all] = every hand task.
+                      # null: the Box family for task=box, [all] otherwise (one model serves both robots)
 cache: outputs/cache  # pretraining/adaptation artifacts shared by runs with the same settings
 eval_seed: 1000000    # first evaluation seed (all training/tuning seeds are below 1,000,000)
 guidance: 1.5         # CFG weight when deploying advantage-conditioned policies (1 = conditional only)

@@ -353,13 +353,47 @@ class ImproveConfig:
     awr: AWRSchema = field(default_factory=AWRSchema)
     trainer: TrainerSchema = field(default_factory=TrainerSchema)  # max_steps: set per stage by the profile
     model: Any = None
+    #: the human-video corpus of the pretraining stage: "TASK[:WEIGHT]" entries as in ``record-human``'s
+    #: ``mixture`` (``[all]``: every task with a hand expert, i.e. Box, its atomic interactions and the six
+    #: suite tasks). None: ``RecordHumanConfig``'s Box-family mixture where it holds the task (task=box),
+    #: else ``[all]``, so one pretrained model (cached by its mixture) serves every task and robot.
+    human_mixture: list[str] | None = None
+
+    def human_mixture_weights(self) -> dict[str, float]:
+        """The resolved ``human_mixture`` as {task: weight} (``RecordHumanConfig.mixture_weights``)."""
+        return self._human_config().mixture_weights()
+
+    def _human_config(self) -> RecordHumanConfig:
+        default = RecordHumanConfig().mixture
+        if self.human_mixture is not None:
+            mixture = list(self.human_mixture)
+        else:
+            mixture = default if self.task in parse_mixture(default) else ["all"]
+        return RecordHumanConfig(out=self.cache, mixture=[str(m) for m in mixture])
 
     def validate(self) -> "ImproveConfig":
+        from dgacrl.envs.registry import TASKS
         from dgacrl.improve.methods import get_method
         from dgacrl.improve.rollouts import EVAL_SEED_BASE
 
-        _check_embodiments(self.task, [self.robot])
+        if self.task not in TASKS:
+            raise ValueError(f"Unknown task={self.task!r}; choose one of {sorted(TASKS)}.")
+        if self.robot not in TASKS[self.task][1]:
+            raise ValueError(f"task={self.task!r} does not run on robot={self.robot!r}; choose robot from "
+                             f"{list(TASKS[self.task][1])} (docs/tasks.md lists each task's robot).")
         get_method(self.method)
+        if self.pretrained is None:  # the corpus must show the task, or BC and eval have no instruction
+            human = self._human_config()
+            try:
+                human.validate()
+            except ValueError as err:
+                raise ValueError(f"human_mixture: {err}") from None
+            weights = human.mixture_weights()
+            if weights.get(self.task, 0.0) <= 0:
+                raise ValueError(
+                    f"human_mixture={list(human.mixture)} records no episode of task={self.task!r}, so the "
+                    f"pretrained policy would not know its instruction {TASKS[self.task][0]().instruction!r}; "
+                    f"add it (human_mixture=[{self.task},...]) or use human_mixture=[all] (every hand task).")
         if not 0 <= self.seed < 9:
             raise ValueError(f"seed must be in 0..8 (training seeds are derived from it below {EVAL_SEED_BASE}), "
                              f"got seed={self.seed}.")

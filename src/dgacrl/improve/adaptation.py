@@ -4,13 +4,16 @@ Collection"): collect robot rollouts with the frozen human-pretrained policy, th
 Per episode index ``i`` (``rng = default_rng([seed, i, attempt])``, so a collection made in one go or
 resumed in pieces is the same):
 
-1. a scene: the Box scene (cube + open box) reset with a seed drawn from ``rng``;
-2. a proposal from the ``InstructionProposer`` (default ``AffordanceProposer``): task + parameters,
-   instruction, contact target;
+1. a scene, drawn from ``scenes`` (default ``adaptation_scenes``: the scenes the robot runs that the
+   bundle's vocabulary covers — the Box scene on the Franka with the Box-family corpus; the Stretch's
+   suite scenes with a suite corpus), reset with a seed drawn from ``rng``;
+2. a proposal from the ``InstructionProposer`` (default ``AffordanceProposer`` restricted to the bundle's
+   vocabulary): task + parameters, instruction, contact target;
 3. the episode runs in the proposal's task env (same embodiment; its reset with the same seed reproduces
    the scene exactly, because every proposed interaction is feasible in it — checked), driven by the
    ``AdaptationController``: open-loop pre-contact motion, then the pretrained policy conditioned on the
-   instruction until the episode ends (the interaction's success criterion, or its time limit);
+   instruction until the episode ends (the interaction's success criterion — in a suite scene the
+   proposal's ``InteractionCriterion`` on the scene's own env, or the task's — or its time limit);
 4. the rollout is stored in the on-disk episode format (``source="adaptation"``); an episode that went
    unstable is skipped, counted, and the index retried.
 
@@ -44,10 +47,12 @@ from dgacrl.improve.precontact import AdaptationController, PreContactConfig
 from dgacrl.improve.proposer import (
     AffordanceProposer,
     InstructionProposer,
+    InteractionCriterion,
     NoProposalError,
 )
 
 SOURCE = "adaptation"
+#: the Box scene (Box and its atomic interactions)
 SCENE_TASK = "box"
 
 
@@ -93,6 +98,81 @@ def check_vocabulary(instructions: Iterable[str], vocab) -> None:
             "proposer's weights to tasks the bundle knows.")
 
 
+def scene_tasks() -> list[str]:
+    """Every scene of the registry: its tasks that are not Box's atomic interactions (Box and the suite)."""
+    from dgacrl.envs.registry import TASKS
+    from dgacrl.envs.tasks.interactions import INTERACTIONS
+
+    return [t for t in TASKS if t not in INTERACTIONS]
+
+
+def adaptation_scenes(embodiment: str, vocab=None) -> list[str]:
+    """The scenes an adaptation on ``embodiment`` explores by default: every scene it runs (registry order)
+    that the bundle's ``vocab`` covers — the Box scene if it holds an instruction of Box or its atomic
+    interactions, a suite scene if it holds the scene task's instruction — so the proposer has something
+    the pretrained policy knows to propose there (all of them without ``vocab``). With the Box-family
+    corpus the Franka explores the Box scene only, as before. Raises ``ValueError`` naming what to
+    configure when none is covered."""
+    from dgacrl.envs.registry import TASKS
+    from dgacrl.improve.proposer import interaction_instructions
+
+    runs = [t for t in scene_tasks() if embodiment in TASKS[t][1]]
+
+    def covered(scene: str) -> bool:
+        said = interaction_instructions() if scene == SCENE_TASK else [TASKS[scene][0]().instruction]
+        return vocab is None or any(s in vocab for s in said)
+
+    known = [t for t in runs if covered(t)]
+    if not known:
+        raise ValueError(
+            f"No adaptation scene for robot {embodiment!r}: it runs {runs}, but the bundle's vocabulary "
+            f"({len(vocab)}: {list(vocab)}) holds none of their instructions, so the proposer has nothing "
+            "the pretrained policy knows to propose. Pretrain on a human corpus that covers them "
+            "(`dgacrl improve human_mixture=[all]`, or `dgacrl record-human mixture=[all]`), or skip the "
+            "adaptation (profile.adapt_episodes=0).")
+    return known
+
+
+def _check_scenes(scenes: list[str], embodiment: str) -> None:
+    from dgacrl.envs.registry import TASKS
+
+    known = scene_tasks()
+    bad = [s for s in scenes if s not in known or embodiment not in TASKS[s][1]]
+    if bad or not scenes:
+        raise ValueError(f"scenes={list(scenes)} invalid on {embodiment!r}: choose scenes it runs from "
+                         f"{[t for t in known if embodiment in TASKS[t][1]]}.")
+
+
+class InteractionEpisode:
+    """A scene's own task env run with an atomic interaction's success criterion and time limit
+    (``InteractionCriterion``) instead of the task's: reward +1 on success (terminates), −1 on the step
+    that reaches ``max_steps`` (or where the task env itself ends first); ``info`` success / subgoal (1
+    once done) are the interaction's. The rollout interface of ``experts.human_recorder.rollout``."""
+
+    def __init__(self, env, criterion: InteractionCriterion):
+        self.env, self.criterion, self._t = env, criterion, 0
+
+    @property
+    def unwrapped(self):
+        return self.env.unwrapped
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._t = 0
+        return obs, {**info, keys.SUCCESS: np.bool_(False), keys.SUBGOAL: np.int64(0)}
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        if info[keys.INVALID]:
+            return obs, 0.0, True, False, info
+        self._t += 1
+        success = self.criterion.success(obs)
+        truncated = not success and (self._t >= self.criterion.max_steps or terminated or truncated)
+        reward = 1.0 if success else (-1.0 if truncated else 0.0)
+        return obs, reward, success, truncated, {**info, keys.SUCCESS: np.bool_(success),
+                                                 keys.SUBGOAL: np.int64(success)}
+
+
 def _obs_config(info: dict) -> dict:
     """The env observation config matching the bundle (H', Lz, Lp)."""
     obs = {"history": info["window"].history}
@@ -123,18 +203,23 @@ class _Envs:
 
 
 def collect_episode(models, info: dict, envs: _Envs, proposer: InstructionProposer, rng: np.random.Generator,
-                    cfg: AdaptationConfig = AdaptationConfig()) -> tuple[TensorDict, dict] | None:
+                    cfg: AdaptationConfig = AdaptationConfig(), scenes: tuple[str, ...] = (SCENE_TASK,)
+                    ) -> tuple[TensorDict, dict] | None:
     """One adaptation episode from ``rng`` (scene, proposal, policy noise), or None if it went invalid.
     Raises ``NoProposalError`` when the proposer finds nothing to do in the scene."""
     from dgacrl.eval.policy_actor import PolicyActor
 
     vocab, window = info["vocab"], info["window"]
+    scene = scenes[0] if len(scenes) == 1 else scenes[int(rng.integers(len(scenes)))]
     scene_seed = int(rng.integers(2**31 - 1))
-    scene_env = envs.get(SCENE_TASK, {})
+    scene_env = envs.get(scene, {})
     scene_obs, _ = scene_env.reset(seed=scene_seed)
     proposal = proposer.propose(scene_env, scene_obs, rng)
     check_vocabulary([proposal.instruction], vocab)
     env = envs.get(proposal.task, proposal.task_kwargs)
+    criterion = getattr(proposal, "criterion", None)
+    if criterion is not None:  # an atomic interaction in a suite scene: its own success and time limit
+        env = InteractionEpisode(env, criterion)
     actor = PolicyActor(models["policy"], window, vocab.id(proposal.instruction), execute=cfg.execute,
                         guidance=cfg.guidance, steps=cfg.flow_steps, seed=int(rng.integers(2**31 - 1)))
     controller = AdaptationController(proposal.contact, actor, cfg.pre_contact, cfg.gripper_alpha)
@@ -146,11 +231,12 @@ def collect_episode(models, info: dict, envs: _Envs, proposer: InstructionPropos
         # the task's own sampler rejected this layout (a borderline feasibility test): draw another scene
         raise SceneMismatchError(f"The {proposal.task} env did not reproduce the scene of seed {scene_seed}.")
     h, w = cfg.image_size
-    K, T_cam = env.camera_matrices(h, w)
+    K, T_cam = env.unwrapped.camera_matrices(h, w)
     td = episode_from_steps(ep["frames"], ep["actions"], ep["rewards"], T_cam)
     meta = make_meta(
         len(ep["frames"]), bool(ep["info"][keys.SUCCESS]), proposal.instruction, proposal.task, envs.embodiment,
-        env.control_dt, K, source=SOURCE, seed=scene_seed, task_kwargs=dict(proposal.task_kwargs),
+        env.unwrapped.control_dt, K, source=SOURCE, seed=scene_seed, scene=scene,
+        task_kwargs=dict(proposal.task_kwargs),
         proposal=proposal.to_meta(), subgoal=int(ep["info"][keys.SUBGOAL]),
         pre_contact_steps=controller.handover_step if controller.handover_step is not None else controller.steps,
         reached_contact=controller.handover_step is not None, contact_error=controller.contact_error,
@@ -162,17 +248,24 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
                                 out_dir: str | os.PathLike | None = None,
                                 progress: Callable[[int, dict], None] | None = None,
                                 proposer: InstructionProposer | None = None,
-                                cfg: AdaptationConfig = AdaptationConfig()) -> CollectedEpisodes:
+                                cfg: AdaptationConfig = AdaptationConfig(),
+                                scenes: list[str] | None = None) -> CollectedEpisodes:
     """Collect ``n_episodes`` adaptation episodes with the frozen pretrained policy ``models["policy"]``.
 
-    ``info`` is ``load_bundle``'s (``window``, ``vocab``, ``config``). With ``out_dir`` every episode is
-    also saved (``save_episode``), numbered after the episodes already there (resumable), and
+    ``info`` is ``load_bundle``'s (``window``, ``vocab``, ``config``). ``scenes``: the scene tasks to
+    explore, one drawn per episode (default ``adaptation_scenes(embodiment, vocab)``); ``proposer``
+    defaults to ``AffordanceProposer(vocabulary=vocab)``. With ``out_dir`` every episode is also saved
+    (``save_episode``), numbered after the episodes already there (resumable), and
     ``out_dir/adaptation.json`` summarizes the run. ``progress(i, stats)`` is called after each episode.
-    Deterministic for a ``seed``. Returns ``CollectedEpisodes`` (a list with ``.stats``).
+    Deterministic for a ``seed``. Returns ``CollectedEpisodes`` (a list with ``.stats``). Raises
+    ``ValueError`` if the first episode index finds nothing to propose in any attempt (the scenes offer
+    nothing the policy's vocabulary holds), naming what to configure.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}.")
-    proposer = proposer or AffordanceProposer()
+    scenes = list(adaptation_scenes(embodiment, info["vocab"]) if scenes is None else scenes)
+    _check_scenes(scenes, embodiment)
+    proposer = proposer or AffordanceProposer(vocabulary=info["vocab"])
     models["policy"].eval()
     first = next_index(out_dir) if out_dir is not None else 0
     if out_dir is not None:
@@ -184,13 +277,14 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
     start = time.perf_counter()
     try:
         for index in range(first, first + n_episodes):
-            got = None
+            got, unproposable = None, []
             for attempt in range(cfg.max_retries + 1):
                 try:
                     got = collect_episode(models, info, envs, proposer, np.random.default_rng([seed, index, attempt]),
-                                          cfg)
-                except NoProposalError:
+                                          cfg, tuple(scenes))
+                except NoProposalError as err:
                     stats["no_proposal"] += 1
+                    unproposable.append(str(err))
                     continue
                 except SceneMismatchError:
                     stats["scene_mismatch"] += 1
@@ -198,6 +292,13 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
                 if got is not None:
                     break
                 stats["skipped_invalid"] += 1
+            if got is None and len(unproposable) == cfg.max_retries + 1 and not out:
+                raise ValueError(
+                    f"Nothing to propose on {embodiment!r} in scene(s) {scenes}: {cfg.max_retries + 1} scenes in a "
+                    f"row offered no feasible interaction (last: {unproposable[-1]}). The proposer only issues "
+                    f"instructions in the bundle's vocabulary ({len(info['vocab'])}: {list(info['vocab'])}); "
+                    "pretrain on a human corpus that covers these scenes (improve: human_mixture=[all]), pass "
+                    "other scenes or proposer weights, or skip the adaptation (profile.adapt_episodes=0).")
             if got is None:
                 stats["gave_up_indices"].append(index)
                 continue
@@ -219,7 +320,7 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
     stats["seconds"] = time.perf_counter() - start
     stats["episodes_per_s"] = stats["episodes"] / max(stats["seconds"], 1e-9)
     stats["success_rate"] = stats["successes"] / max(stats["episodes"], 1)
-    stats["config"] = {**asdict(cfg), "embodiment": embodiment, "seed": seed}
+    stats["config"] = {**asdict(cfg), "embodiment": embodiment, "seed": seed, "scenes": scenes}
     out.stats = stats
     if out_dir is not None:
         with open(Path(out_dir) / "adaptation.json", "w") as f:

@@ -88,24 +88,53 @@ def stage_pretrain(cfg: ImproveConfig) -> Path:
     from dgacrl.train.pretrain import run_pretrain
 
     if cfg.pretrained:
-        return Path(cfg.pretrained)
+        return check_task_instruction(cfg, Path(cfg.pretrained))
     p = cfg.profile
-    key = _cache_key("pretrain", p.human_episodes, p.pretrain_steps, p.batch_size, cfg.model)
-    root = Path(cfg.cache) / f"pretrain_{key}"
+    mixture = cfg.human_mixture_weights()
+    root = Path(cfg.cache) / f"pretrain_{pretrain_cache_key(cfg)}"
     bundle = root / "models.pt"
     if bundle.is_file():
         log(f"human-pretrained models from the cache: {bundle}")
-        return bundle
+        return check_task_instruction(cfg, bundle)
     missing = p.human_episodes - next_index(root / "human")  # resumable: record only what is missing
     if missing > 0:
-        log(f"recording {missing} human-video episodes (floating hand) -> {root / 'human'}")
-        record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=missing, seed=0))
+        log(f"recording {missing} human-video episodes (floating hand, mixture {mixture}) -> {root / 'human'}")
+        record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=missing, seed=0,
+                                        mixture=[f"{t}:{w}" for t, w in mixture.items()]))
     log(f"pretraining pi, f, V for {p.pretrain_steps} steps")
     run_pretrain(PretrainConfig(
         data=str(root / "human"), out=str(root), seed=0, val_fraction=0.1, model=cfg.model,
         trainer=TrainerSchema(max_steps=p.pretrain_steps, batch_size=p.batch_size, threads=cfg.threads,
                               val_every=max(p.pretrain_steps // 2, 1), checkpoint_every=max(p.pretrain_steps // 4, 1)),
         metrics=PretrainMetricsSchema(dynamics_windows=256, policy_episodes=0)))
+    return check_task_instruction(cfg, bundle)
+
+
+def pretrain_cache_key(cfg: ImproveConfig) -> str:
+    """Cache key of the human-pretrained bundle: the corpus (size, mixture) and the training settings, not
+    the task or robot, so runs of every task share one model pretrained on one mixture (e.g. ``[all]``).
+    The Box-family default mixture keeps the key it had before the mixture was configurable."""
+    from dgacrl.config import RecordHumanConfig, parse_mixture
+
+    p = cfg.profile
+    parts = ["pretrain", p.human_episodes, p.pretrain_steps, p.batch_size, cfg.model]
+    mixture = cfg.human_mixture_weights()
+    if mixture != parse_mixture(RecordHumanConfig().mixture):
+        parts.append(sorted(mixture.items()))
+    return _cache_key(*parts)
+
+
+def check_task_instruction(cfg: ImproveConfig, bundle: Path) -> Path:
+    """``bundle`` if its instruction vocabulary holds the task's instruction (the BC demos, rollouts and
+    evaluation are conditioned on it); else ``ValueError`` saying how to get a bundle that does."""
+    vocab = load_bundle(bundle)[1]["vocab"]
+    instruction = _instruction(cfg)
+    if instruction not in vocab:
+        raise ValueError(
+            f"The human-pretrained bundle {bundle} does not know the instruction of task={cfg.task!r} "
+            f"({instruction!r}); its vocabulary has {len(vocab)}: {list(vocab)}. Pretrain on a human corpus "
+            f"that contains the task: pretrained=null with human_mixture=[all] (or [{cfg.task},...]; a small "
+            "profile.human_episodes may also miss it), or pass a bundle pretrained on such a corpus.")
     return bundle
 
 
@@ -208,7 +237,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     config = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
-              "profile": asdict(cfg.profile), "model": cfg.model, "policy_init": cfg.policy_init}
+              "profile": asdict(cfg.profile), "model": cfg.model, "policy_init": cfg.policy_init,
+              "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture)}
     stages = Stages(out, json.loads(json.dumps(config, default=str)))
     p, t_start = cfg.profile, time.perf_counter()
     base_seed = cfg.seed * SEED_STRIDE
