@@ -99,3 +99,21 @@ def test_notebook_opens_a_run(pretrained, tmp_path):
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "dgac on box/franka" in text and "D_repair:" in text
     assert (out / "advantages.png").is_file()
+
+
+def test_table_separates_variants_and_refuses_duplicate_seeds(tmp_path):
+    import tools.make_table as make_table
+
+    def run(name, method, seed, init, successes):
+        d = tmp_path / name
+        d.mkdir()
+        res = {"task": "box", "robot": "franka", "method": method, "seed": seed, "policy_init": init,
+               "eval_episodes": 10, "stages": {"bc": {"success_rate": 0.2}}, "final": {"successes": successes}}
+        (d / "results.json").write_text(json.dumps(res))
+        return str(d)
+
+    runs = [run("a", "dgac", 0, "pretrained", 1), run("b", "dgac", 0, "previous", 3), run("c", "bc", 0, "pretrained", 2)]
+    table = make_table.main(runs)
+    assert "| dgac | 10.0" in table and "| dgac (policy_init=previous) | 30.0" in table and "| bc | 20.0" in table
+    with pytest.raises(SystemExit, match="two runs of dgac on box/franka with seed 0"):
+        make_table.main([*runs, run("d", "dgac", 0, "pretrained", 5)])

@@ -41,7 +41,10 @@ def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
             succ, n = int(round(ev["success_rate"] * ev["episodes"])), ev["episodes"]
         else:
             succ, n = res["final"]["successes"], res["eval_episodes"]
-        cell = cells[(res["method"], f"{res['task']}/{res['robot']}")]
+        cell = cells[(row_label(res), f"{res['task']}/{res['robot']}")]
+        if res["seed"] in cell["per_seed"]:
+            raise SystemExit(f"make_table: two runs of {row_label(res)} on {res['task']}/{res['robot']} with seed "
+                             f"{res['seed']} (the second is {run}); pass each (method, seed) once.")
         cell["successes"] += succ
         cell["episodes"] += n
         cell["per_seed"][res["seed"]] = succ / n
@@ -49,9 +52,16 @@ def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
     return cells
 
 
+def row_label(res: dict) -> str:
+    """The table row of a run: its method, plus any non-default variant (e.g. ``policy_init=previous``)."""
+    init = res.get("policy_init", "pretrained")
+    return res["method"] if init == "pretrained" else f"{res['method']} (policy_init={init})"
+
+
 def render(cells: dict) -> str:
     tasks = sorted({t for _, t in cells})
-    methods = [m for m in METHODS if any((m, t) in cells for t in tasks)]
+    labels = {m for m, _ in cells}
+    methods = [m for m in METHODS if m in labels] + sorted(m for m in labels if m not in METHODS)
     head = "| method | " + " | ".join(tasks) + " |"
     lines = [head, "|" + "---|" * (len(tasks) + 1)]
     for m in methods:

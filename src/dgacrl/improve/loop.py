@@ -353,7 +353,7 @@ def build_results(cfg: ImproveConfig, stages: Stages, final: dict) -> dict:
             if "rollouts" in d:
                 st[name]["rollouts"] = d["rollouts"]
     results = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
-               "profile": cfg.profile.name, "eval_episodes": final["episodes"], "stages": st,
+               "profile": cfg.profile.name, "policy_init": cfg.policy_init, "eval_episodes": final["episodes"], "stages": st,
                "final": {"success_rate": final["success_rate"], "ci95": final["ci95"],
                          "successes": final["successes"], "first_eval_seed": cfg.eval_seed,
                          "guidance": final.get("guidance", 1.0)}}
