@@ -36,6 +36,8 @@ def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
     cells: dict = defaultdict(lambda: {"successes": 0, "episodes": 0, "per_seed": {}, "bc": []})
     for run in runs:
         res = json.loads((run / "results.json").read_text())
+        if "policy_init" not in res and (run / "stages.json").is_file():  # runs from before results had it
+            res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
         if eval_seed is not None:
             ev = json.loads((run / f"eval_{eval_seed}.json").read_text())
             succ, n = int(round(ev["success_rate"] * ev["episodes"])), ev["episodes"]
