@@ -19,6 +19,7 @@ from dgacrl.envs.tasks.interactions import INTERACTIONS
 from dgacrl.envs.tasks.kitchen import KitchenConfig, KitchenTask
 from dgacrl.envs.tasks.microwave import MicrowaveConfig, MicrowaveTask
 from dgacrl.envs.tasks.socks import SocksConfig, SocksTask
+from dgacrl.envs.tasks.suite_interactions import SUITE_INTERACTIONS
 from dgacrl.envs.tasks.sweep import SweepConfig, SweepTask
 from dgacrl.envs.tasks.table import TableConfig, TableTask
 
@@ -42,6 +43,11 @@ TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
     "microwave": (_task_factory(MicrowaveTask, MicrowaveConfig), ("stretch", "hand")),
     "table": (_task_factory(TableTask, TableConfig), ("stretch", "hand")),
     "basketball": (_task_factory(BasketballTask, BasketballConfig), ("stretch", "hand")),
+    # atomic interactions in the Socks, Kitchen and Microwave scenes (human-video corpus, proposer);
+    # open_drawer is hand-only: its expert drags the shut drawer out by friction on the panel's top,
+    # which the Stretch's gripper does not manage (0/20, docs/tasks.md)
+    **{name: (_task_factory(task_cls, cfg_cls), ("hand",) if name == "open_drawer" else ("stretch", "hand"))
+       for name, (task_cls, cfg_cls) in SUITE_INTERACTIONS.items()},
 }
 EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
     "franka": Franka,

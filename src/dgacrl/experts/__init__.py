@@ -8,6 +8,7 @@ from dgacrl.experts.interactions import LiftExpert, MoveExpert, PushBoxExpert, P
 from dgacrl.experts.kitchen import KitchenExpert
 from dgacrl.experts.microwave import MicrowaveExpert
 from dgacrl.experts.socks import SocksExpert
+from dgacrl.experts.suite_interactions import SUITE_INTERACTION_EXPERTS
 from dgacrl.experts.sweep import SweepExpert
 from dgacrl.experts.table import TableExpert
 from dgacrl.experts.waypoints import Phase, WaypointExpert
@@ -15,7 +16,8 @@ from dgacrl.experts.waypoints import Phase, WaypointExpert
 #: task name -> expert class ``(noise, seed, cfg)``; the task's config carries the instruction parameters
 EXPERTS = {"box": BoxExpert, "push": PushExpert, "lift": LiftExpert, "move": MoveExpert,
            "push_box": PushBoxExpert, "sweep": SweepExpert, "socks": SocksExpert, "kitchen": KitchenExpert,
-           "microwave": MicrowaveExpert, "table": TableExpert, "basketball": BasketballExpert}
+           "microwave": MicrowaveExpert, "table": TableExpert, "basketball": BasketballExpert,
+           **SUITE_INTERACTION_EXPERTS}
 
 
 def make_expert(env, noise: float = 0.0, seed: int | None = None) -> WaypointExpert:

@@ -45,17 +45,11 @@ class LidGeometry:
         return self.hinge(obs) + np.array([cy * local[0], sy * local[0], local[2]])
 
 
-def kitchen_phases(cfg: KitchenConfig, memo: StartMemo, hover: float = 0.1, carry_height: float = 0.21,
-                   push_along: float = 0.13, lead: float = 0.3, pre_close: float = 0.2,
-                   below_centre: float = 0.01, floor_clearance: float = 0.012,
-                   drop_front: float = 0.03) -> list[Phase]:
-    """Waypoint phases. ``push_along`` (m from the hinge) is where the fingers push the lid, ``lead``
-    (rad) how far ahead of the lid's angle they are commanded, ``pre_close`` the closure with which
-    the fingers approach the vegetable (narrow enough to stay clear of the pan's and sink's walls)."""
+def press_button_phases(cfg: KitchenConfig, hover: float = 0.1) -> list[Phase]:
+    """(a) Closed fingers above the button → press it down until it is home → rise (slowly, until the
+    released lid stands open)."""
     lid = LidGeometry(cfg)
-    push_out = cfg.lid_thickness / 2 + 0.022
 
-    # --- (a) press the button ----------------------------------------------------------------------
     def button_top(obs) -> np.ndarray:
         p, _ = token_pose(obs, BUTTON)
         return p + np.array([0.0, 0.0, cfg.button_half / 2])
@@ -74,6 +68,56 @@ def kitchen_phases(cfg: KitchenConfig, memo: StartMemo, hover: float = 0.1, carr
         if lid.angle(obs) < cfg.open_angle:  # wait (slowly rising) until the lid stands open
             top[2] += 0.05
         return top, None, 1.0
+
+    return [
+        Phase("above_button", above_button, tol=0.012, timeout=40, max_step=0.035, group="button"),
+        Phase("press", press, tol=0.006, timeout=25, max_step=0.012, group="button"),
+        Phase("rise", rise, tol=0.015, timeout=20, max_step=0.03, noisy=False),
+    ]
+
+
+def close_lid_phases(cfg: KitchenConfig, memo: StartMemo, push_along: float = 0.13,
+                     lead: float = 0.3) -> list[Phase]:
+    """(f) Closed fingers behind the standing lid, ``push_along`` (m from the hinge) → push it forward
+    along its arc, commanded ``lead`` (rad) ahead of its angle, until it falls shut → back away."""
+    lid = LidGeometry(cfg)
+    push_out = cfg.lid_thickness / 2 + 0.022
+
+    # --- (f) close the lid -------------------------------------------------------------------------
+    def top_edge_z(obs) -> float:
+        return float(lid.point(obs, lid.angle(obs), 2 * cfg.cooker_half, push_out)[2])
+
+    def behind_lid(obs):
+        p = lid.point(obs, lid.angle(obs), push_along, push_out + 0.03)
+        return np.array([p[0], p[1], top_edge_z(obs) + 0.06]), token_pose(obs, COOKER)[1], 1.0
+
+    def down_behind(obs):
+        p = lid.point(obs, lid.angle(obs), push_along, push_out + 0.01)
+        return p, token_pose(obs, COOKER)[1], 1.0
+
+    def push(obs):
+        a = max(lid.angle(obs) - lead, 0.0)
+        return lid.point(obs, a, push_along, push_out), token_pose(obs, COOKER)[1], 1.0
+
+    def leave(obs):
+        p = memo.wrist(obs, "leave")
+        return np.array([p[0] - 0.05, p[1], p[2] + 0.1]), None, 1.0
+
+    return [
+        Phase("behind_lid", behind_lid, tol=0.015, timeout=40, max_step=0.03, group="lid"),
+        Phase("down_behind", down_behind, tol=0.01, timeout=20, max_step=0.02, group="lid"),
+        Phase("push_lid", push, tol=0.015, timeout=60, max_step=0.02, group="lid"),
+        Phase("leave", leave, tol=0.02, timeout=1000, max_step=0.03, noisy=False),
+    ]
+
+
+def kitchen_phases(cfg: KitchenConfig, memo: StartMemo, hover: float = 0.1, carry_height: float = 0.21,
+                   push_along: float = 0.13, lead: float = 0.3, pre_close: float = 0.2,
+                   below_centre: float = 0.01, floor_clearance: float = 0.012,
+                   drop_front: float = 0.03) -> list[Phase]:
+    """Waypoint phases. ``push_along`` (m from the hinge) is where the fingers push the lid, ``lead``
+    (rad) how far ahead of the lid's angle they are commanded, ``pre_close`` the closure with which
+    the fingers approach the vegetable (narrow enough to stay clear of the pan's and sink's walls)."""
 
     # --- (b)-(c) reach and grasp the vegetable -----------------------------------------------------
     def veg_yaw(obs) -> float:
@@ -133,30 +177,7 @@ def kitchen_phases(cfg: KitchenConfig, memo: StartMemo, hover: float = 0.1, carr
         p = memo.wrist(obs, "release")
         return np.array([p[0], p[1], carry_height + 0.05]), None, 0.0
 
-    # --- (f) close the lid -------------------------------------------------------------------------
-    def top_edge_z(obs) -> float:
-        return float(lid.point(obs, lid.angle(obs), 2 * cfg.cooker_half, push_out)[2])
-
-    def behind_lid(obs):
-        p = lid.point(obs, lid.angle(obs), push_along, push_out + 0.03)
-        return np.array([p[0], p[1], top_edge_z(obs) + 0.06]), token_pose(obs, COOKER)[1], 1.0
-
-    def down_behind(obs):
-        p = lid.point(obs, lid.angle(obs), push_along, push_out + 0.01)
-        return p, token_pose(obs, COOKER)[1], 1.0
-
-    def push(obs):
-        a = max(lid.angle(obs) - lead, 0.0)
-        return lid.point(obs, a, push_along, push_out), token_pose(obs, COOKER)[1], 1.0
-
-    def leave(obs):
-        p = memo.wrist(obs, "leave")
-        return np.array([p[0] - 0.05, p[1], p[2] + 0.1]), None, 1.0
-
-    return [
-        Phase("above_button", above_button, tol=0.012, timeout=40, max_step=0.035, group="button"),
-        Phase("press", press, tol=0.006, timeout=25, max_step=0.012, group="button"),
-        Phase("rise", rise, tol=0.015, timeout=20, max_step=0.03, noisy=False),
+    return press_button_phases(cfg, hover) + [
         Phase("above_vegetable", above_veg, tol=0.015, timeout=40, max_step=0.035, group="grasp", yaw_tol=0.15),
         Phase("descend", at_veg, tol=0.006, timeout=20, max_step=0.02, group="grasp"),
         Phase("close", close, tol=1.0, hold=5, timeout=8, group="grasp"),
@@ -166,11 +187,7 @@ def kitchen_phases(cfg: KitchenConfig, memo: StartMemo, hover: float = 0.1, carr
         Phase("lower", lower, tol=0.01, timeout=20, max_step=0.02, group="place"),
         Phase("release", release, tol=1.0, hold=4, timeout=6, noisy=False),
         Phase("up", up, tol=0.02, timeout=15, max_step=0.03, noisy=False),
-        Phase("behind_lid", behind_lid, tol=0.015, timeout=40, max_step=0.03, group="lid"),
-        Phase("down_behind", down_behind, tol=0.01, timeout=20, max_step=0.02, group="lid"),
-        Phase("push_lid", push, tol=0.015, timeout=60, max_step=0.02, group="lid"),
-        Phase("leave", leave, tol=0.02, timeout=1000, max_step=0.03, noisy=False),
-    ]
+    ] + close_lid_phases(cfg, memo, push_along, lead)
 
 
 class KitchenExpert(_MemoExpert):

@@ -57,11 +57,10 @@ class DoorGeometry:
         return token_pose(obs, SHELL)[1] + angle - np.pi / 2
 
 
-def microwave_phases(cfg: MicrowaveConfig, memo: StartMemo, pull_to: float = 0.87, push_to: float = 1.75,
-                     lead: float = 0.3, push_along: float = 0.14, hover: float = 0.07,
-                     above_centre: float = 0.015, deep: float = 0.015) -> list[Phase]:
-    """Waypoint phases; ``pull_to`` / ``push_to`` are the hinge angles (rad) the tab pull and the inner
-    push aim for, ``lead`` (rad) how far ahead of the door's angle the wrist is commanded."""
+def open_door_phases(cfg: MicrowaveConfig, memo: StartMemo, pull_to: float = 0.87, push_to: float = 1.75,
+                     lead: float = 0.3, push_along: float = 0.14, hover: float = 0.07) -> list[Phase]:
+    """(a) Pinch the pull tab and swing the door to ``pull_to`` (rad) → let go, rise → push it from its
+    inner side towards ``push_to`` → back off; the wrist is commanded ``lead`` (rad) ahead of the door."""
     door = DoorGeometry(cfg)
     top = cfg.height
     tab_along = cfg.door_width + cfg.tab_width - 0.025  # the pinch point on the tab
@@ -108,6 +107,26 @@ def microwave_phases(cfg: MicrowaveConfig, memo: StartMemo, pull_to: float = 0.8
     def back_off(obs):
         a = door.angle(obs)
         return np.array([*door.point(obs, a, push_along, push_normal + 0.05), top + 0.02]), None, 1.0
+
+    return [
+        Phase("approach_tab", above_tab, tol=0.015, timeout=40, max_step=0.035, group="tab"),
+        Phase("descend_tab", at_tab, tol=0.006, timeout=20, max_step=0.02, group="tab"),
+        Phase("pinch", pinch, tol=1.0, hold=5, timeout=8, group="tab"),
+        Phase("pull_door", pull, tol=0.015, timeout=50, max_step=0.02, group="tab"),
+        Phase("let_go", let_go, tol=1.0, hold=3, timeout=5, noisy=False),
+        Phase("rise", rise, tol=0.015, timeout=20, max_step=0.03, noisy=False),
+        Phase("above_inside", above_inside, tol=0.015, timeout=30, max_step=0.03, group="push"),
+        Phase("descend_inside", down_inside, tol=0.01, timeout=20, max_step=0.02, group="push"),
+        Phase("push_door", push, tol=0.015, timeout=50, max_step=0.02, group="push"),
+        Phase("back_off", back_off, tol=0.02, timeout=20, max_step=0.03, noisy=False),
+    ]
+
+
+def microwave_phases(cfg: MicrowaveConfig, memo: StartMemo, pull_to: float = 0.87, push_to: float = 1.75,
+                     lead: float = 0.3, push_along: float = 0.14, hover: float = 0.07,
+                     above_centre: float = 0.015, deep: float = 0.015) -> list[Phase]:
+    """Waypoint phases; ``pull_to`` / ``push_to`` are the hinge angles (rad) the tab pull and the inner
+    push aim for, ``lead`` (rad) how far ahead of the door's angle the wrist is commanded."""
 
     # --- (b)-(c) reach, grasp and take out the drink -----------------------------------------------
     def grasp_height(obs) -> float:
@@ -179,17 +198,7 @@ def microwave_phases(cfg: MicrowaveConfig, memo: StartMemo, pull_to: float = 0.8
     def up(obs):
         return memo.wrist(obs, "up") + np.array([0.0, 0.0, 0.1]), rot(obs), 0.0
 
-    return [
-        Phase("approach_tab", above_tab, tol=0.015, timeout=40, max_step=0.035, group="tab"),
-        Phase("descend_tab", at_tab, tol=0.006, timeout=20, max_step=0.02, group="tab"),
-        Phase("pinch", pinch, tol=1.0, hold=5, timeout=8, group="tab"),
-        Phase("pull_door", pull, tol=0.015, timeout=50, max_step=0.02, group="tab"),
-        Phase("let_go", let_go, tol=1.0, hold=3, timeout=5, noisy=False),
-        Phase("rise", rise, tol=0.015, timeout=20, max_step=0.03, noisy=False),
-        Phase("above_inside", above_inside, tol=0.015, timeout=30, max_step=0.03, group="push"),
-        Phase("descend_inside", down_inside, tol=0.01, timeout=20, max_step=0.02, group="push"),
-        Phase("push_door", push, tol=0.015, timeout=50, max_step=0.02, group="push"),
-        Phase("back_off", back_off, tol=0.02, timeout=20, max_step=0.03, noisy=False),
+    return open_door_phases(cfg, memo, pull_to, push_to, lead, push_along, hover) + [
         Phase("pregrasp", pregrasp, tol=0.012, timeout=40, max_step=0.03, group="drink", yaw_tol=0.1),
         Phase("insert", insert, tol=0.008, timeout=30, max_step=0.015, group="drink"),
         Phase("close", close, tol=1.0, hold=5, timeout=8, group="drink"),
