@@ -10,6 +10,7 @@ from dgacrl import keys
 from dgacrl.config import TASK_SUITE, ExpertSuccessConfig, RecordHumanConfig
 from dgacrl.envs import make_env, make_torchrl_env
 from dgacrl.envs.registry import EMBODIMENTS, TASKS, env_id
+from dgacrl.envs.tasks.suite_interactions import SUITE_INTERACTIONS
 from dgacrl.experts import EXPERTS
 from dgacrl.experts import human_recorder as hr
 from tests.helpers import pose_action
@@ -90,7 +91,7 @@ def test_seeded_reset_is_reproducible(pair_env):
     assert not np.array_equal(a[keys.TOKENS], c[keys.TOKENS])
 
 
-@pytest.mark.parametrize("task", [t for t in TASK_SUITE if t != "box"])
+@pytest.mark.parametrize("task", [t for t in TASK_SUITE if t != "box"] + sorted(SUITE_INTERACTIONS))
 def test_recorder_covers_the_task_with_the_hand(tmp_path, task):
     summary = hr.record_corpus(RecordHumanConfig(out=str(tmp_path), episodes=1, mixture=[task]), progress=False)
     assert summary["episodes"] == 1 and set(summary["per_task"]) == {task}
