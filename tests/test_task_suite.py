@@ -101,3 +101,21 @@ def test_recorder_covers_the_task_with_the_hand(tmp_path, task):
 def test_all_mixture_names_every_suite_task():
     weights = RecordHumanConfig(out="x", mixture=["all"]).mixture_weights()
     assert set(TASK_SUITE) <= set(weights)
+
+
+def test_task_configs_refuse_values_that_would_silently_misbehave():
+    from dgacrl.envs.tasks.kitchen import KitchenConfig
+    from dgacrl.envs.tasks.microwave import MicrowaveConfig
+    from dgacrl.envs.tasks.suite_interactions import CloseLidConfig
+    from dgacrl.envs.tasks.table import TableConfig
+
+    with pytest.raises(ValueError, match="the lid would fall shut by itself"):
+        CloseLidConfig(start_angle=1.25)
+    with pytest.raises(ValueError, match="released lid falls shut"):
+        KitchenConfig(hold_angle=1.25, lid_range=1.7)
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        KitchenConfig(max_steps=0)
+    with pytest.raises(ValueError, match="rest_speed > 0"):
+        MicrowaveConfig(rest_speed=0.0)
+    with pytest.raises(ValueError, match="place_clearance >= 0"):
+        TableConfig(place_clearance=-0.01)

@@ -172,6 +172,7 @@ def test_all_objects_in_without_ever_picking_the_brush_is_no_success(env):
     status = _hand_away(env)
     assert env.task.objects_inside(env.data).all()
     assert not status.success and status.subgoal == 0
+    assert env.task.failure == "the objects got into the dustpan before the brush was picked up"
 
 
 def test_putting_the_brush_down_early_latches_a_failure(env):

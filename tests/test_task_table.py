@@ -88,10 +88,13 @@ def _put_sponge(env, xy, height: float = 0.0, yaw: float = 0.0, roll: float = 0.
     return task.evaluate(m, d, env.embodiment)
 
 
-def test_patches_clear_only_under_a_sponge_touching_the_table(env):
+def test_patches_clear_only_under_a_held_sponge_touching_the_table(env, monkeypatch):
     env.reset(seed=2)
     task = env.task
     centre = task.stain_xy
+    _put_sponge(env, centre)  # on the stain but not held (shoved there): wipes nothing
+    assert task.cleared_fraction == 0.0
+    monkeypatch.setattr(task, "sponge_held", lambda *a: True)  # from here on the hand holds it
     _put_sponge(env, centre, height=0.01)  # hovering 1 cm above: wipes nothing
     assert task.cleared_fraction == 0.0
     # on the table, 3 mm off the centre: the 9 x 5 cm footprint covers the centres of 3 x 2 patches

@@ -88,6 +88,8 @@ class KitchenConfig:
     max_steps: int = 260
 
     def __post_init__(self) -> None:
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}.")
         unknown = [v for v in self.vegetables if v not in VEGETABLES]
         if not self.vegetables or unknown:
             raise ValueError(f"vegetables={self.vegetables!r} must be a non-empty subset of "
@@ -103,6 +105,10 @@ class KitchenConfig:
         if not 0 < self.closed_angle < self.open_angle <= self.hold_angle < self.lid_range <= np.pi:
             raise ValueError("Need 0 < closed_angle < open_angle <= hold_angle < lid_range <= pi; got "
                              f"{self.closed_angle=}, {self.open_angle=}, {self.hold_angle=}, {self.lid_range=}.")
+        if not self.lid_stays_open(self.hold_angle):
+            raise ValueError(f"hold_angle={self.hold_angle} rad: there the lid's gravity torque exceeds "
+                             f"lid_friction={self.lid_friction} N·m and the released lid falls shut; raise "
+                             f"hold_angle above {self.min_open_angle:.3f} or lid_friction.")
         biggest = max(self.vegetable_extent(v) for v in self.vegetables)
         if 2 * biggest[2] > self.cooker_height - self.cooker_wall - 0.01:
             raise ValueError(f"The tallest vegetable ({2 * biggest[2]:.3f} m) would keep the lid open: raise "
@@ -128,6 +134,16 @@ class KitchenConfig:
     @property
     def cooker_half(self) -> float:
         return self.cooker_inner_half + self.cooker_wall
+
+    def lid_stays_open(self, angle: float) -> bool:
+        """Whether hinge friction holds the lid at ``angle`` (rad) against its gravity torque
+        ``m g (l / 2) cos(angle)``, l = the lid's depth 2 · ``cooker_half``."""
+        return bool(self.lid_mass * 9.81 * self.cooker_half * np.cos(angle) < self.lid_friction)
+
+    @property
+    def min_open_angle(self) -> float:
+        """Smallest angle (rad) at which an open lid stays up by friction alone."""
+        return float(np.arccos(np.clip(self.lid_friction / (self.lid_mass * 9.81 * self.cooker_half), -1.0, 1.0)))
 
 
 def _box(body, half, pos, rgba, **kw):

@@ -72,6 +72,8 @@ class MicrowaveConfig:
     max_steps: int = 260
 
     def __post_init__(self) -> None:
+        if self.max_steps < 1 or self.rest_speed <= 0:
+            raise ValueError(f"Need max_steps >= 1 and rest_speed > 0; got {self.max_steps=}, {self.rest_speed=}.")
         unknown = [s for s in self.drink_shapes if s not in DRINK_SHAPES]
         if not self.drink_shapes or unknown:
             raise ValueError(f"drink_shapes={self.drink_shapes!r} must be a non-empty subset of "

@@ -171,6 +171,9 @@ class CloseLidConfig(KitchenConfig):
         if not self.open_angle <= self.start_angle < self.lid_range:
             raise ValueError(f"Got {self.start_angle=}: the lid must start open, in [open_angle={self.open_angle}, "
                              f"lid_range={self.lid_range}).")
+        if not self.lid_stays_open(self.start_angle):
+            raise ValueError(f"start_angle={self.start_angle} rad: the lid would fall shut by itself (friction holds "
+                             f"it only above {self.min_open_angle:.3f} rad); raise start_angle.")
 
 
 class CloseLidTask(KitchenTask):

@@ -348,7 +348,10 @@ class SweepTask(Task):
         if self._all_in and not np.all(self.objects_inside(data, loose=True)):
             self.failure = "an object left the dustpan after all had been swept in"
         elif not self._all_in and np.all(self.objects_inside(data)):
-            self._all_in = True
+            if self._picked:
+                self._all_in = True
+            else:  # the paper's order: grasp the brush, then sweep with it
+                self.failure = "the objects got into the dustpan before the brush was picked up"
         elif self._picked and not self._all_in and self.brush_placed(model, data, embodiment):
             self.failure = "the brush was put down before all objects were in the dustpan"
 

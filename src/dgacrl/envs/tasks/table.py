@@ -74,6 +74,9 @@ class TableConfig:
             raise ValueError(f"sponge_abs_y_range holds |y| values, got {self.sponge_abs_y_range=}.")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}.")
+        if self.rest_speed <= 0 or self.reach_distance <= 0 or self.place_clearance < 0:
+            raise ValueError(f"Need rest_speed > 0, reach_distance > 0 and place_clearance >= 0; got "
+                             f"{self.rest_speed=}, {self.reach_distance=}, {self.place_clearance=}.")
 
     @property
     def stain_half(self) -> tuple[float, float]:
@@ -170,8 +173,9 @@ class TableTask(Task):
         return float(data.xpos[self._sponge_id][2] - np.abs(rot[2]) @ np.asarray(self.cfg.sponge_half))
 
     def after_step(self, model, data, embodiment: Embodiment) -> None:
-        """Wipe: clear the patches under the sponge while it touches the table."""
-        if self.sponge_bottom(data) > self.cfg.clear_height:
+        """Wipe: clear the patches under the sponge while it is held and touches the table (a sponge
+        shoved across the stain without a grasp does not wipe: subgoal (b) comes first)."""
+        if self.sponge_bottom(data) > self.cfg.clear_height or not self.sponge_held(model, data, embodiment):
             return
         rot = data.xmat[self._sponge_id].reshape(3, 3)
         centres = self._patch_local + self.stain_xy  # world xy of the patch centres
