@@ -100,3 +100,18 @@ def front_rotation(roll: float = 0.0) -> np.ndarray:
     c, s = np.cos(roll), np.sin(roll)
     rot_x = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
     return rot_x @ np.stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
+
+
+def prefixed_geom_ids(model: mujoco.MjModel, prefix: str) -> np.ndarray:
+    """Ids of every geom on a body whose name starts with ``prefix`` (an attached robot's geoms)."""
+    bodies = {i for i in range(model.nbody) if model.body(i).name.startswith(prefix)}
+    return np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in bodies])
+
+
+def site_pose(model: mujoco.MjModel, qpos: np.ndarray, site: str) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics: position [3] and rotation [3, 3] of ``site`` at configuration ``qpos [nq]``."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    sid = model.site(site).id
+    return data.site_xpos[sid].copy(), data.site_xmat[sid].reshape(3, 3).copy()

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from dgacrl.envs.controller import IKConfig, WristIK
-from dgacrl.envs.embodiments.base import Embodiment, Workspace
+from dgacrl.envs.embodiments.base import Embodiment, Workspace, prefixed_geom_ids, site_pose
 
 PREFIX = "franka/"
 ARM_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
@@ -102,8 +102,7 @@ class Franka(Embodiment):
         self._finger_qadr = np.array([model.jnt_qposadr[model.joint(PREFIX + j).id] for j in FINGER_JOINTS])
         self._arm_act = np.array([model.actuator(PREFIX + j.split(":")[-1]).id for j in ARM_JOINTS])
         self._finger_act = np.array([model.actuator(PREFIX + a).id for a in FINGER_ACTUATORS])
-        body_ids = [i for i in range(model.nbody) if model.body(i).name.startswith(PREFIX)]
-        self._geom_ids = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in body_ids])
+        self._geom_ids = prefixed_geom_ids(model, PREFIX)
         # IK runs on the robot alone, placed at the same base position.
         ik_spec = mujoco.MjSpec.from_string(_ik_model_xml())
         ik_spec.body("robot_base").pos = list(self.base_pos)
@@ -113,13 +112,7 @@ class Franka(Embodiment):
         home[self._ik_qadr] = HOME_Q
         self._ik = WristIK(ik_model, GRASP_SITE, home, self.ik_cfg)
         self._ik_home = home
-        # Home grasp pose from forward kinematics.
-        ik_data = mujoco.MjData(ik_model)
-        ik_data.qpos[:] = home
-        mujoco.mj_kinematics(ik_model, ik_data)
-        sid = ik_model.site(GRASP_SITE).id
-        self._home_pos = ik_data.site_xpos[sid].copy()
-        self._home_rot = ik_data.site_xmat[sid].reshape(3, 3).copy()
+        self._home_pos, self._home_rot = site_pose(ik_model, home, GRASP_SITE)  # home grasp pose (FK)
         self.last_ik_error = 0.0
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:

@@ -43,7 +43,8 @@ import mujoco
 import numpy as np
 
 from dgacrl.envs.controller import IKConfig, WristIK
-from dgacrl.envs.embodiments.base import Embodiment, Workspace, front_rotation  # noqa: F401 (re-exported)
+from dgacrl.envs.embodiments.base import (  # noqa: F401 (front_rotation re-exported)
+    Embodiment, Workspace, front_rotation, prefixed_geom_ids, site_pose)
 
 PREFIX = "stretch/"
 URDF_FILE = "stretch_description_SE3_eoa_wrist_dw3_tool_sg3.urdf"
@@ -227,8 +228,7 @@ class Stretch(Embodiment):
         act = {n: model.actuator(PREFIX + n).id for n in ACTUATORS}
         self._act = act
         self._finger_qadr = model.jnt_qposadr[[model.joint(PREFIX + j).id for j in FINGER_JOINTS]]
-        body_ids = [i for i in range(model.nbody) if model.body(i).name.startswith(PREFIX)]
-        self._geom_ids = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in body_ids])
+        self._geom_ids = prefixed_geom_ids(model, PREFIX)
         # IK runs on the robot alone, placed like in the scene.
         ik_spec = mujoco.MjSpec.from_string(_robot_xml())
         ik_spec.body(BASE).pos = list(self.base_pos)
@@ -245,12 +245,7 @@ class Stretch(Embodiment):
             cost[ik_model.jnt_dofadr[ik_model.joint(j).id]] = c
         self._ik.posture_task.set_cost(cost)
         self._ik_home = home
-        ik_data = mujoco.MjData(ik_model)
-        ik_data.qpos[:] = home
-        mujoco.mj_kinematics(ik_model, ik_data)
-        sid = ik_model.site(GRASP_SITE).id
-        self._home_pos = ik_data.site_xpos[sid].copy()
-        self._home_rot = ik_data.site_xmat[sid].reshape(3, 3).copy()
+        self._home_pos, self._home_rot = site_pose(ik_model, home, GRASP_SITE)  # home grasp pose (FK)
         self.last_ik_error = 0.0
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
