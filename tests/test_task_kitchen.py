@@ -2,7 +2,6 @@
 vegetable), the button that releases the cooker's lid, success only with the vegetable in the cooker and
 the lid fully closed, and the scripted expert on the hand and the Stretch."""
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -38,13 +37,6 @@ def test_specs_pass_check_env_specs():
     td = env.rollout(3)
     assert td[keys.NEXT, keys.TOKENS].shape == (3, 8, TOKEN_DIM)
     assert td[keys.NEXT, keys.TOKEN_MASK][0].sum() == 7  # cooker, lid, button, stove, pan, sink, vegetable
-    env.close()
-
-
-def test_gym_ids_are_registered():
-    assert "dgacrl/HandKitchen-v0" in gym.registry and "dgacrl/StretchKitchen-v0" in gym.registry
-    env = gym.make("dgacrl/HandKitchen-v0")
-    assert env.unwrapped.task.name == "kitchen"
     env.close()
 
 

@@ -2,7 +2,6 @@
 only for a released drink standing upright on the plate outside the microwave, and the scripted expert
 (which opens the door, then takes the drink out with a horizontal grasp) on the hand and the Stretch."""
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -38,13 +37,6 @@ def test_specs_pass_check_env_specs():
     td = env.rollout(3)
     assert td[keys.NEXT, keys.TOKENS].shape == (3, 8, TOKEN_DIM)
     assert td[keys.NEXT, keys.TOKEN_MASK][0].sum() == 5  # shell, door, handle, drink, plate
-    env.close()
-
-
-def test_gym_ids_are_registered():
-    assert "dgacrl/HandMicrowave-v0" in gym.registry and "dgacrl/StretchMicrowave-v0" in gym.registry
-    env = gym.make("dgacrl/HandMicrowave-v0")
-    assert env.unwrapped.task.name == "microwave"
     env.close()
 
 

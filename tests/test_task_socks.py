@@ -1,7 +1,6 @@
 """Socks (Stretch task): specs, seeded randomization of the paper's variants, the drawer's dynamics,
 success only when both socks are in the closed drawer, and the scripted expert on the hand and Stretch."""
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -36,13 +35,6 @@ def test_specs_pass_check_env_specs():
     td = env.rollout(3)
     assert td[keys.NEXT, keys.TOKENS].shape == (3, 8, TOKEN_DIM)
     assert td[keys.NEXT, keys.TOKEN_MASK][0].sum() == 4  # drawer, two socks, basket
-    env.close()
-
-
-def test_gym_ids_are_registered():
-    assert "dgacrl/HandSocks-v0" in gym.registry and "dgacrl/StretchSocks-v0" in gym.registry
-    env = gym.make("dgacrl/HandSocks-v0")
-    assert env.unwrapped.task.name == "socks"
     env.close()
 
 

@@ -27,6 +27,13 @@ def test_the_suite_is_complete():
     assert "stretch" in EMBODIMENTS
 
 
+def test_the_issues_gym_ids_exist():
+    ids = ["dgacrl/FrankaBox-v0", "dgacrl/FrankaSweep-v0", "dgacrl/StretchSocks-v0", "dgacrl/StretchKitchen-v0",
+           "dgacrl/StretchMicrowave-v0", "dgacrl/StretchTable-v0", "dgacrl/StretchBasketball-v0"]
+    ids += ["dgacrl/Hand" + i.split("/")[1].removeprefix("Franka").removeprefix("Stretch") for i in ids]
+    assert all(i in gym.registry for i in ids)
+
+
 @pytest.fixture(scope="module", params=PAIRS, ids=[f"{t}-{e}" for t, e in PAIRS])
 def pair_env(request):
     task, emb = request.param
@@ -40,6 +47,7 @@ def test_registered_id_and_torchrl_specs(pair_env):
     name = env_id(task, emb)
     assert name in gym.registry
     genv = gym.make(name)
+    assert genv.unwrapped.task.name == task and genv.unwrapped.embodiment.name == emb
     obs, info = genv.reset(seed=0)
     assert genv.observation_space.contains(obs) and set(info) == set(keys.INFO_KEYS)
     assert not info[keys.SUCCESS] and info[keys.SUBGOAL] == 0

@@ -3,7 +3,6 @@ wiping rule (patches cleared only by a sponge touching the table over them, show
 stain token's articulation), success only after cleaning with the sponge put back, and the scripted
 expert on the hand and Stretch."""
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -37,13 +36,6 @@ def test_specs_pass_check_env_specs():
     td = env.rollout(3)
     assert td[keys.NEXT, keys.TOKENS].shape == (3, 8, TOKEN_DIM)
     assert td[keys.NEXT, keys.TOKEN_MASK][0].sum() == 2  # sponge, stain
-    env.close()
-
-
-def test_gym_ids_are_registered():
-    assert "dgacrl/HandTable-v0" in gym.registry and "dgacrl/StretchTable-v0" in gym.registry
-    env = gym.make("dgacrl/HandTable-v0")
-    assert env.unwrapped.task.name == "table"
     env.close()
 
 
