@@ -49,6 +49,37 @@ def test_seeded_reset_is_reproducible(fixture, request):
     np.testing.assert_array_equal(np.stack(o1), np.stack(o2))
 
 
+
+@pytest.mark.parametrize("fixture", ["franka_env", "hand_env"])
+def test_snapshot_restore_replays_exactly(fixture, request):
+    """A snapshot restored twice continues bit for bit as the original, with a task latch and the
+    observer's noise included; a snapshot of another model is refused."""
+    env = request.getfixturevalue(fixture)
+    base = env.unwrapped
+    env.reset(seed=3)
+    for _ in range(4):
+        env.step(pose_action([0.45, 0.05, 0.15]))
+    snap = base.snapshot()
+    actions = [pose_action([0.4 + 0.02 * i, -0.05, 0.12], closure=float(i % 2)) for i in range(6)]
+
+    def play():
+        out = [env.step(a) for a in actions]
+        return np.stack([o[keys.POINTS] for o, *_ in out]), [r for _, r, *_ in out], base._t
+
+    first = play()
+    base.restore(snap)
+    second = play()
+    base.restore(snap)
+    third = play()
+    for other in (second, third):
+        np.testing.assert_array_equal(first[0], other[0])
+        assert first[1:] == other[1:]
+    snap["data"] = mujoco.MjData(mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>"))
+    with pytest.raises(ValueError, match="snapshot of another model"):
+        base.restore(snap)
+    with pytest.raises(ValueError, match="not a ManipulationEnv snapshot"):
+        base.restore({"data": base.data})
+
 def test_object_tokens_describe_the_props(franka_env):
     env = franka_env
     obs, _ = env.reset(seed=3)

@@ -117,3 +117,34 @@ def test_table_separates_variants_and_refuses_duplicate_seeds(tmp_path):
     assert "| dgac | 10.0" in table and "| dgac (policy_init=previous) | 30.0" in table and "| bc | 20.0" in table
     with pytest.raises(SystemExit, match="two runs of dgac on box/franka with seed 0"):
         make_table.main([*runs, run("d", "dgac", 0, "pretrained", 5)])
+
+
+def test_dgac_ground_truth_tool(pretrained, tmp_path):
+    """tools/dgac_ground_truth.py restores failed states of a finished run and executes the original chunk
+    and DGAC's max / median / min / random candidates in the simulator."""
+    import tools.dgac_ground_truth as gt
+
+    out = tmp_path / "gt_run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    res = gt.main([str(out), "--iteration", "1", "--episodes", "2", "--others", "1", "--delta-v", "2.0",
+                   "--delta-s", "0.0", "--max-states", "2", "--seed", "3000000", "--out", str(tmp_path / "gt.json")])
+    saved = json.loads((tmp_path / "gt.json").read_text())
+    assert saved["all"]["states"] == len(saved["rows"]) == len(res["rows"]) <= 2
+    assert saved["failed_states"] >= saved["recoverable_states"]
+    for row in saved["rows"]:
+        assert set(row["variants"]) == set(gt.VARIANTS)
+        assert row["variants"]["original"]["pred_value"] is None
+        assert all(isinstance(v["success"], bool) for v in row["variants"].values())
+    with pytest.raises(FileNotFoundError, match="has no iteration 3"):
+        gt.main([str(out), "--iteration", "3"])
+
+
+def test_roc_auc():
+    import numpy as np
+
+    from tools.dgac_ground_truth import roc_auc
+
+    assert roc_auc(np.array([0.9, 0.8, 0.1]), np.array([True, True, False])) == 1.0
+    assert roc_auc(np.array([0.1, 0.2, 0.9]), np.array([True, False, False])) == 0.0
+    assert roc_auc(np.array([0.5, 0.5]), np.array([True, False])) == 0.5
+    assert np.isnan(roc_auc(np.array([0.5]), np.array([True])))

@@ -265,14 +265,22 @@ class DGACTransform(Transform):
                     keys.VALUE_GAIN: pred - v_t})
         return out
 
-    def _repair(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor]:
-        """Recoverable states ``td [R]`` with references ``ref [R]`` -> ``(a* [R, H, 20], V(o^*) [R])``."""
+    @torch.no_grad()
+    def candidates(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Alg. 1 lines 3-5 for states ``td [R]`` with retrieved references ``ref [R]`` (bank rows):
+        ``(chunks [R, N, H, 20], values [R, N], u [R])``, all ``N`` candidates (1 for ``reference``) with
+        ``V(o^_{t+H-1})`` and the uniforms of random selection. ``_repair`` selects from these; analysis
+        tools (``tools/dgac_ground_truth.py``) read them all. Draws from the transform's generator."""
         cfg, bank, dev = self.cfg, self._bank, td.device
+        if bank is None:
+            raise RuntimeError(f"{EMPTY_BANK} (call set_reference(succ_windows) first).")
+        if bank.device != dev:
+            bank = self._bank = bank.to(dev)
         n = 1 if self.mode == "reference" else cfg.n_candidates
         p, f = self.policy, self.dynamics
         noise = C.draw_noise(self._generator, td.batch_size[0], n, (p.horizon, p.action_dim), (f.Lz, f.D),
                              (f.Lp, f.Hp), cfg.w_low, cfg.w_high).to(dev)
-        with self._autocast():
+        with _eval(p, f, self.value), self._autocast():
             if self.mode == "reference":  # V2: the reference's own chunk is the only candidate
                 chunks = bank[keys.ACTION_CHUNK][ref][:, None]
             else:
@@ -280,9 +288,14 @@ class DGACTransform(Transform):
                 h_tilde = bank.select(keys.CONTEXT, keys.CONTEXT_MASK)[ref]
                 chunks = C.sample_candidates(p, h_t, h_tilde, noise.w_n, noise.eps_a, cfg.policy_steps)
             values = C.score_candidates(f, self.value, td, chunks, noise.eps_z, noise.eps_p, cfg.dynamics_steps)
-        pick = torch.zeros(len(ref), dtype=torch.long, device=dev) if self.selector is None \
-            else self.selector(values, noise.u)
-        rows = torch.arange(len(ref), device=dev)
+        return chunks.float(), values, noise.u
+
+    def _repair(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor]:
+        """Recoverable states ``td [R]`` with references ``ref [R]`` -> ``(a* [R, H, 20], V(o^*) [R])``."""
+        chunks, values, u = self.candidates(td, ref)
+        pick = torch.zeros(len(ref), dtype=torch.long, device=td.device) if self.selector is None \
+            else self.selector(values, u)
+        rows = torch.arange(len(ref), device=td.device)
         return chunks[rows, pick], values[rows, pick]
 
     def _empty(self, td: TensorDictBase, key: str) -> Tensor:

@@ -9,6 +9,8 @@ the right step. Bad input and simulator instability are handled as documented in
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -140,6 +142,30 @@ class ManipulationEnv(gym.Env):
         self._needs_reset = terminated or truncated
         return self._observation(), reward, terminated, truncated, self._info(
             status.success, status.subgoal, clipped, False)
+
+    # --- snapshots ------------------------------------------------------------------------------------
+    #: what a snapshot holds: physics (MjData), the Python state of the task (latches), embodiment (IK warm
+    #: start), observer (point history), the step counter and the env's random generator
+    _SNAPSHOT = ("data", "task", "embodiment", "observer", "_t", "_np_random", "_needs_reset")
+
+    def snapshot(self) -> dict:
+        """A deep copy of everything that determines the rest of the episode (``_SNAPSHOT``), sharing
+        the compiled ``model``. ``restore(snapshot)`` continues exactly from here (same actions give the
+        same observations bit for bit); one snapshot can be restored many times (counterfactual rollouts
+        from one state, e.g. ``tools/dgac_ground_truth.py``). About 40 ms for the Franka (its IK model is
+        copied too)."""
+        return copy.deepcopy({name: getattr(self, name) for name in self._SNAPSHOT}, {id(self.model): self.model})
+
+    def restore(self, snapshot: dict) -> None:
+        """Return to a state taken by ``snapshot()`` of this env (the snapshot itself stays reusable)."""
+        missing = [n for n in self._SNAPSHOT if n not in snapshot]
+        if missing:
+            raise ValueError(f"not a ManipulationEnv snapshot (missing {missing}); take it with env.snapshot().")
+        if snapshot["data"].qpos.shape != self.data.qpos.shape:
+            raise ValueError(f"snapshot of another model (nq {snapshot['data'].qpos.shape[0]} vs "
+                             f"{self.data.qpos.shape[0]}): restore it into the env it was taken from.")
+        for name, value in copy.deepcopy(snapshot, {id(self.model): self.model}).items():
+            setattr(self, name, value)
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -1,0 +1,248 @@
+"""Ground truth for DGAC in simulation: do the candidates DGAC ranks highest actually do better?
+
+The paper cannot check this on real robots; in MuJoCo we can restore a failed state and execute each
+candidate. For a finished ``dgacrl improve`` run and one of its iterations k, this tool
+
+1. loads the models of iteration k at the moment DGAC ran (``iterK/fv.pt``: the policy that collected the
+   iteration's rollouts, f and V fine-tuned on all data) and D_succ of that iteration (the demos and the
+   successful rollouts of iterations <= k) as DGAC's reference bank;
+2. rolls that policy out on fresh seeds (``--seed``.., disjoint from training and evaluation seeds) and
+   snapshots the simulator (``ManipulationEnv.snapshot``) at every ``repair_stride``-th step;
+3. for states of failed episodes (all recoverable ones, plus up to ``--others`` not recoverable per episode),
+   runs DGAC's retrieval and candidate generation (``DGACTransform.candidates``: N chunks, V(f(o, a)));
+4. from each state executes, in the simulator, the chunk the policy played (``original``) and the candidates
+   DGAC's selection rules pick (``max`` = ours, ``median``, ``min``, ``random``), then lets the same policy
+   continue to the end of the episode with the same noise for every variant (common random numbers).
+
+It prints and writes (``--out``) the realized success of each variant, paired wins of ``max`` against the
+others, and how well the predicted value ranks the executed candidates (ROC-AUC of V(f(o, a)) for the
+realized success). Usage::
+
+    python tools/dgac_ground_truth.py RUN_DIR --iteration 1 --episodes 40 --out gt.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dgacrl import keys
+from dgacrl.config import ImproveConfig
+from dgacrl.data.episode import episode_from_steps, make_meta
+from dgacrl.data.experience import ExperienceStore
+from dgacrl.data.windows import EpisodeWindows
+from dgacrl.dgac import DGACConfig, DGACTransform
+from dgacrl.eval.stats import wilson_interval
+from dgacrl.improve.loop import _env, _fingerprint, _instruction
+from dgacrl.improve.rollouts import make_actor
+from dgacrl.train.bundle import load_bundle
+
+VARIANTS = ("original", "max", "median", "min", "random")
+
+
+def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties count half; NaN without both classes."""
+    pos, neg = score[label], score[~label]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    diff = pos[:, None] - neg[None, :]
+    return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
+
+
+def load_iteration(run: Path, k: int):
+    """``(cfg, models, info, guidance, d_succ episodes)`` of iteration ``k`` of the run at ``run``."""
+    stages = json.loads((run / "stages.json").read_text())
+    conf = stages["config"]
+    fv = run / f"iter{k}" / "fv.pt"
+    if not fv.is_file():
+        raise FileNotFoundError(f"{fv} is missing: run {run} has no iteration {k} (a loop method, finished "
+                                "past its fine-tuning step, is needed).")
+    cfg = ImproveConfig(task=conf["task"], robot=conf["robot"], method=conf["method"], seed=conf["seed"], out=str(run))
+    models, info = load_bundle(fv)
+    guidance = 1.0 if k == 1 else stages["done"][f"iter{k - 1}"]["guidance"]
+    store = ExperienceStore.open(run / "store", _fingerprint(cfg, info))
+    try:
+        sources = ("demo",) + tuple(f"rollout_iter{j}" for j in range(1, k + 1))
+        succ = store.episodes("success", sources=sources, require=True)
+    finally:
+        store.close()
+    return cfg, models, info, guidance, succ
+
+
+class Episode:
+    """A rollout of ``actor`` with a snapshot (env + the actor's history frames) every ``stride`` steps."""
+
+    def __init__(self, env, actor, seed: int, stride: int):
+        base = env.unwrapped
+        obs, _ = env.reset(seed=seed)
+        actor.reset()
+        self.frames, self.actions, self.rewards, self.snapshots = [obs], [], [0.0], {}
+        self.invalid, t = False, 0
+        while True:
+            if t % stride == 0:
+                self.snapshots[t] = (base.snapshot(), list(actor.history.frames))
+            action = actor.act(obs)
+            obs, reward, terminated, truncated, info = env.step(action)
+            if info[keys.INVALID]:
+                self.invalid = True
+                break
+            self.frames.append(obs)
+            self.actions.append(np.asarray(action, np.float32))
+            self.rewards.append(float(reward))
+            t += 1
+            if terminated or truncated:
+                break
+        self.success = bool(info[keys.SUCCESS]) and not self.invalid
+        if self.actions:
+            self.actions.append(self.actions[-1])
+
+
+def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int) -> dict:
+    """From ``snapshot`` = (env state, history frames): play ``chunk [H, 20]`` open loop, then ``actor`` to
+    the episode's end (its noise reseeded with ``seed``). ``{"success", "subgoal"}`` (subgoal at chunk end)."""
+    base = env.unwrapped
+    state, frames = snapshot
+    base.restore(state)
+    actor.reset()
+    actor.history.frames = list(frames)
+    actor.generator.manual_seed(seed)
+    obs = base._observation()
+    info, done, subgoal = {keys.SUCCESS: False, keys.INVALID: False}, False, None
+    for a in chunk:
+        actor.history.push(obs)
+        obs, _, terminated, truncated, info = env.step(a)
+        done = terminated or truncated or bool(info[keys.INVALID])
+        if done:
+            break
+    subgoal = int(info.get(keys.SUBGOAL, 0))
+    while not done:
+        obs, _, terminated, truncated, info = env.step(actor.act(obs))
+        done = terminated or truncated or bool(info[keys.INVALID])
+    return {"success": bool(info[keys.SUCCESS]) and not bool(info[keys.INVALID]), "subgoal": subgoal}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path, help="a finished (or past iteration k's fine-tuning) dgacrl improve run")
+    ap.add_argument("--iteration", type=int, default=1)
+    ap.add_argument("--episodes", type=int, default=40, help="fresh rollouts of the iteration's policy")
+    ap.add_argument("--seed", type=int, default=3_000_000, help="first rollout seed (disjoint from the run's)")
+    ap.add_argument("--others", type=int, default=3, help="not-recoverable states per failed episode")
+    ap.add_argument("--top-k", type=int, default=None, help="override dgac.top_k")
+    ap.add_argument("--delta-s", type=float, default=None, help="override dgac.delta_s")
+    ap.add_argument("--delta-v", type=float, default=None, help="override dgac.delta_v")
+    ap.add_argument("--max-states", type=int, default=None, help="stop after evaluating this many states")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    t_start = time.perf_counter()
+
+    cfg, models, info, guidance, succ = load_iteration(args.run, args.iteration)
+    d = cfg.dgac
+    dcfg = DGACConfig(n_candidates=d.n_candidates, top_k=args.top_k or d.top_k,
+                      delta_v=d.delta_v if args.delta_v is None else args.delta_v,
+                      delta_s=d.delta_s if args.delta_s is None else args.delta_s, policy_steps=d.policy_steps,
+                      dynamics_steps=d.dynamics_steps, similarity=d.similarity, sigma_s=d.sigma_s, seed=0)
+    window, vocab = replace(info["window"], indicator=1), info["vocab"]
+    transform = DGACTransform(models["policy"], models["dynamics"], models["value"], dcfg)
+    transform.set_reference(_all(EpisodeWindows(succ, window, vocab)))
+    stride = cfg.profile.repair_stride
+
+    env = _env(cfg, info)
+    base = env.unwrapped
+    K, T_cam = base.camera_matrices(120, 160)
+    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=args.seed,
+                       execute=cfg.execute)
+    rng = np.random.default_rng(args.seed)
+    rows, n_fail, n_states, n_rec = [], 0, 0, 0
+    for e in range(args.episodes):
+        if args.max_states is not None and len(rows) >= args.max_states:
+            break
+        ep = Episode(env, actor, args.seed + e, stride)
+        if ep.success or ep.invalid:
+            continue
+        n_fail += 1
+        td = episode_from_steps(ep.frames, ep.actions, ep.rewards, T_cam)
+        meta = make_meta(len(ep.frames), False, base.instruction, base.task.name, base.embodiment.name,
+                         base.control_dt, K, source="ground_truth", seed=args.seed + e)
+        windows = EpisodeWindows([(td, meta)], window, vocab)
+        steps = [t for t in sorted(ep.snapshots) if t < len(windows)]
+        wins = windows.__getitems__(torch.tensor(steps))
+        rel = transform(wins.clone())
+        n_states += len(steps)
+        rec = rel[keys.RECOVERABLE].numpy()
+        n_rec += int(rec.sum())
+        chosen = list(np.flatnonzero(rec))
+        others = np.flatnonzero(~rec)
+        chosen += list(rng.choice(others, size=min(args.others, len(others)), replace=False))
+        for i in chosen:
+            if args.max_states is not None and len(rows) >= args.max_states:
+                break
+            ref = rel[keys.RETRIEVED_INDEX][i : i + 1]
+            if int(ref) < 0:
+                continue
+            chunks, values, _ = transform.candidates(wins[i : i + 1], ref)
+            chunks, values = chunks[0].numpy(), values[0].numpy()
+            order = np.argsort(values)
+            picks = {"original": None, "max": int(order[-1]), "median": int(order[len(order) // 2]),
+                     "min": int(order[0]), "random": int(rng.integers(len(values)))}
+            row = {"episode": args.seed + e, "step": steps[i], "recoverable": bool(rec[i]),
+                   "similarity": float(rel[keys.SIMILARITY][i]), "variants": {}}
+            cseed = int(rng.integers(2**31))
+            for name, j in picks.items():
+                chunk = wins[keys.ACTION_CHUNK][i].numpy() if j is None else chunks[j]
+                out = counterfactual(env, actor, ep.snapshots[steps[i]], chunk, cseed)
+                out["pred_value"] = None if j is None else float(values[j])
+                row["variants"][name] = out
+            rows.append(row)
+        print(f"episode {e}: failed, {len(steps)} states, {int(rec.sum())} recoverable; {len(rows)} evaluated so far",
+              flush=True)
+    env.close()
+    summary = summarize(rows)
+    summary.update({"run": str(args.run), "iteration": args.iteration, "episodes": args.episodes,
+                    "failed_episodes": n_fail, "failed_states": n_states, "recoverable_states": n_rec,
+                    "dgac": {"top_k": dcfg.top_k, "delta_s": dcfg.delta_s, "delta_v": dcfg.delta_v,
+                             "n_candidates": dcfg.n_candidates}, "seconds": time.perf_counter() - t_start})
+    print(json.dumps({k: v for k, v in summary.items() if k != "rows"}, indent=1))
+    if args.out:
+        args.out.write_text(json.dumps({**summary, "rows": rows}, indent=1))
+    return {**summary, "rows": rows}
+
+
+def _all(ds: EpisodeWindows):
+    return ds.__getitems__(torch.arange(len(ds)))
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Success per variant (all evaluated states and the recoverable subset), paired max-vs-X wins/losses,
+    ROC-AUC of V(f(o, a)) for the realized success over the executed candidates."""
+    out = {}
+    for subset, sel in (("all", rows), ("recoverable", [r for r in rows if r["recoverable"]])):
+        block = {"states": len(sel)}
+        for v in VARIANTS:
+            s = sum(r["variants"][v]["success"] for r in sel)
+            lo, hi = wilson_interval(s, len(sel)) if sel else (float("nan"), float("nan"))
+            block[v] = {"success_rate": s / len(sel) if sel else float("nan"), "ci95": [lo, hi],
+                        "mean_subgoal": float(np.mean([r["variants"][v]["subgoal"] for r in sel])) if sel else None}
+        for v in VARIANTS:
+            if v == "max":
+                continue
+            wins = sum(r["variants"]["max"]["success"] > r["variants"][v]["success"] for r in sel)
+            losses = sum(r["variants"]["max"]["success"] < r["variants"][v]["success"] for r in sel)
+            block[f"max_vs_{v}"] = {"wins": wins, "losses": losses}
+        score = np.array([r["variants"][v]["pred_value"] for r in sel for v in VARIANTS if v != "original"])
+        label = np.array([r["variants"][v]["success"] for r in sel for v in VARIANTS if v != "original"], bool)
+        block["value_auc"] = roc_auc(score, label) if len(score) else float("nan")
+        out[subset] = block
+    return out
+
+
+if __name__ == "__main__":
+    main()
