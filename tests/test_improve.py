@@ -134,6 +134,7 @@ def test_dgac_ground_truth_tool(pretrained, tmp_path):
     for row in saved["rows"]:
         assert set(row["variants"]) == set(gt.VARIANTS)
         assert row["variants"]["original"]["pred_value"] is None
+        assert row["replay_exact"]  # restoring the snapshot and replaying the policy's chunk is exact
         assert all(isinstance(v["success"], bool) for v in row["variants"].values())
     with pytest.raises(FileNotFoundError, match="has no iteration 3"):
         gt.main([str(out), "--iteration", "3"])

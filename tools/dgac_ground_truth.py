@@ -86,7 +86,7 @@ class Episode:
         self.invalid, t = False, 0
         while True:
             if t % stride == 0:
-                self.snapshots[t] = (base.snapshot(), list(actor.history.frames))
+                self.snapshots[t] = (base.snapshot(), list(actor.history.frames), obs)
             action = actor.act(obs)
             obs, reward, terminated, truncated, info = env.step(action)
             if info[keys.INVALID]:
@@ -104,27 +104,31 @@ class Episode:
 
 
 def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int) -> dict:
-    """From ``snapshot`` = (env state, history frames): play ``chunk [H, 20]`` open loop, then ``actor`` to
-    the episode's end (its noise reseeded with ``seed``). ``{"success", "subgoal"}`` (subgoal at chunk end)."""
+    """From ``snapshot`` = (env state, history frames, observation): play ``chunk [H, 20]`` open loop, then
+    ``actor`` to the episode's end (its noise reseeded with ``seed``). Returns ``{"success", "subgoal"}``
+    (subgoal at the chunk's end) and, privately, ``"_played"`` / ``"_obs"``: the steps of the chunk played and
+    the observation after them."""
     base = env.unwrapped
-    state, frames = snapshot
+    state, frames, obs = snapshot
     base.restore(state)
     actor.reset()
     actor.history.frames = list(frames)
     actor.generator.manual_seed(seed)
-    obs = base._observation()
-    info, done, subgoal = {keys.SUCCESS: False, keys.INVALID: False}, False, None
+    info, done = {keys.SUCCESS: False, keys.INVALID: False}, False
+    played = 0
     for a in chunk:
         actor.history.push(obs)
         obs, _, terminated, truncated, info = env.step(a)
+        played += 1
         done = terminated or truncated or bool(info[keys.INVALID])
         if done:
             break
-    subgoal = int(info.get(keys.SUBGOAL, 0))
+    subgoal, chunk_obs = int(info.get(keys.SUBGOAL, 0)), obs
     while not done:
         obs, _, terminated, truncated, info = env.step(actor.act(obs))
         done = terminated or truncated or bool(info[keys.INVALID])
-    return {"success": bool(info[keys.SUCCESS]) and not bool(info[keys.INVALID]), "subgoal": subgoal}
+    return {"success": bool(info[keys.SUCCESS]) and not bool(info[keys.INVALID]), "subgoal": subgoal,
+            "_played": played, "_obs": chunk_obs}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -199,6 +203,10 @@ def main(argv: list[str] | None = None) -> dict:
             for name, j in picks.items():
                 chunk = wins[keys.ACTION_CHUNK][i].numpy() if j is None else chunks[j]
                 out = counterfactual(env, actor, ep.snapshots[steps[i]], chunk, cseed)
+                played, obs_end = out.pop("_played"), out.pop("_obs")
+                if j is None:  # the policy's own chunk replays the recorded episode exactly (a self-check)
+                    t_end = min(steps[i] + played, len(ep.frames) - 1)
+                    row["replay_exact"] = all(np.array_equal(obs_end[k], ep.frames[t_end][k]) for k in obs_end)
                 out["pred_value"] = None if j is None else float(values[j])
                 row["variants"][name] = out
             rows.append(row)
@@ -220,12 +228,27 @@ def _all(ds: EpisodeWindows):
     return ds.__getitems__(torch.arange(len(ds)))
 
 
+def within_state_ranking(rows: list[dict]) -> dict:
+    """Pairs of executed candidates of the same state with different realized outcomes: the fraction where
+    the successful one has the higher V(f(o, a)) (0.5 = chance; what ``max`` selection relies on)."""
+    right = pairs = 0
+    for r in rows:
+        cands = [r["variants"][v] for v in VARIANTS if v != "original"]
+        for i, a in enumerate(cands):
+            for b in cands[i + 1:]:
+                if a["success"] != b["success"] and a["pred_value"] != b["pred_value"]:
+                    pairs += 1
+                    win, lose = (a, b) if a["success"] else (b, a)
+                    right += win["pred_value"] > lose["pred_value"]
+    return {"pairs": pairs, "correct": right / pairs if pairs else float("nan")}
+
+
 def summarize(rows: list[dict]) -> dict:
     """Success per variant (all evaluated states and the recoverable subset), paired max-vs-X wins/losses,
     ROC-AUC of V(f(o, a)) for the realized success over the executed candidates."""
     out = {}
     for subset, sel in (("all", rows), ("recoverable", [r for r in rows if r["recoverable"]])):
-        block = {"states": len(sel)}
+        block = {"states": len(sel), "replay_exact": sum(r.get("replay_exact", False) for r in sel)}
         for v in VARIANTS:
             s = sum(r["variants"][v]["success"] for r in sel)
             lo, hi = wilson_interval(s, len(sel)) if sel else (float("nan"), float("nan"))
@@ -240,6 +263,7 @@ def summarize(rows: list[dict]) -> dict:
         score = np.array([r["variants"][v]["pred_value"] for r in sel for v in VARIANTS if v != "original"])
         label = np.array([r["variants"][v]["success"] for r in sel for v in VARIANTS if v != "original"], bool)
         block["value_auc"] = roc_auc(score, label) if len(score) else float("nan")
+        block["value_within_state"] = within_state_ranking(sel)
         out[subset] = block
     return out
 
