@@ -56,7 +56,7 @@ def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
 
 
 def load_iteration(run: Path, k: int):
-    """``(cfg, models, info, guidance, d_succ episodes)`` of iteration ``k`` of the run at ``run``."""
+    """``(cfg, models, info, guidance, D_succ episodes, D_fail episodes)`` of iteration ``k`` of ``run``."""
     stages = json.loads((run / "stages.json").read_text())
     conf = stages["config"]
     fv = run / f"iter{k}" / "fv.pt"
@@ -70,9 +70,10 @@ def load_iteration(run: Path, k: int):
     try:
         sources = ("demo",) + tuple(f"rollout_iter{j}" for j in range(1, k + 1))
         succ = store.episodes("success", sources=sources, require=True)
+        fail = store.episodes("fail", sources=sources)
     finally:
         store.close()
-    return cfg, models, info, guidance, succ
+    return cfg, models, info, guidance, succ, fail
 
 
 class Episode:
@@ -82,6 +83,7 @@ class Episode:
         base = env.unwrapped
         obs, _ = env.reset(seed=seed)
         actor.reset()
+        actor.generator.manual_seed(seed)  # the rollouts do not depend on the analysis (paired across models)
         self.frames, self.actions, self.rewards, self.snapshots = [obs], [], [0.0], {}
         self.invalid, t = False, 0
         while True:
@@ -142,13 +144,23 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--delta-s", type=float, default=None, help="override dgac.delta_s")
     ap.add_argument("--delta-v", type=float, default=None, help="override dgac.delta_v")
     ap.add_argument("--max-states", type=int, default=None, help="stop after evaluating this many states")
+    ap.add_argument("--finetune-steps", type=int, default=0,
+                    help="fine-tune f and V this many more steps on the iteration's data first (TD x10, as the "
+                         "loop does; logs and checkpoints under --work): does a better-trained f/V rank better?")
+    ap.add_argument("--work", type=Path, default=None, help="directory for --finetune-steps (default: next to --out)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
 
-    cfg, models, info, guidance, succ = load_iteration(args.run, args.iteration)
+    cfg, models, info, guidance, succ, fail = load_iteration(args.run, args.iteration)
+    if args.finetune_steps > 0:
+        from dgacrl.improve.iteration import finetune_dynamics_value
+
+        work = args.work or (args.out.with_suffix("") if args.out else Path("dgac_ground_truth_finetune"))
+        all_set = EpisodeWindows(succ + fail, replace(info["window"], indicator=1), info["vocab"])
+        finetune_dynamics_value(cfg, models, info, all_set, work, args.finetune_steps)
     d = cfg.dgac
     dcfg = DGACConfig(n_candidates=d.n_candidates, top_k=args.top_k or d.top_k,
                       delta_v=d.delta_v if args.delta_v is None else args.delta_v,
@@ -215,6 +227,7 @@ def main(argv: list[str] | None = None) -> dict:
     env.close()
     summary = summarize(rows)
     summary.update({"run": str(args.run), "iteration": args.iteration, "episodes": args.episodes,
+                    "finetune_steps": args.finetune_steps,
                     "failed_episodes": n_fail, "failed_states": n_states, "recoverable_states": n_rec,
                     "dgac": {"top_k": dcfg.top_k, "delta_s": dcfg.delta_s, "delta_v": dcfg.delta_v,
                              "n_candidates": dcfg.n_candidates}, "seconds": time.perf_counter() - t_start})
