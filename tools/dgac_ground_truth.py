@@ -16,7 +16,8 @@ candidate. For a finished ``dgacrl improve`` run and one of its iterations k, th
 
 It prints and writes (``--out``) the realized success of each variant, paired wins of ``max`` against the
 others, and how well the predicted value ranks the executed candidates (ROC-AUC of V(f(o, a)) for the
-realized success). Usage::
+realized success). DGAC's settings are ``ImproveConfig``'s defaults (a run's ``stages.json`` does not record
+them); ``--top-k``, ``--delta-s``, ``--delta-v`` override them. Usage::
 
     python tools/dgac_ground_truth.py RUN_DIR --iteration 1 --episodes 40 --out gt.json
 """
