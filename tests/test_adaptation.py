@@ -12,7 +12,8 @@ from dgacrl.improve.adaptation import (
     collect_adaptation_episodes,
 )
 from dgacrl.improve.precontact import AdaptationController, GripperFilter
-from dgacrl.improve.proposer import AffordanceProposer, NoProposalError, scene_objects
+from dgacrl.improve.affordances import scene_objects
+from dgacrl.improve.proposer import AffordanceProposer, NoProposalError
 
 TINY_ARCH = {"layers": 1, "heads": 2, "width": 32}
 
@@ -21,7 +22,7 @@ TINY_ARCH = {"layers": 1, "heads": 2, "width": 32}
 def bundle(tmp_path_factory):
     """A tiny, randomly initialised bundle whose vocabulary holds every atomic instruction."""
     from dgacrl.data.windows import EpisodeWindows
-    from dgacrl.improve.proposer import interaction_instructions
+    from dgacrl.improve.affordances import interaction_instructions
     from dgacrl.models.config import load_model_config
     from dgacrl.models.language import InstructionVocab
     from dgacrl.train.bundle import load_bundle, save_bundle

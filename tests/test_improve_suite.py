@@ -9,11 +9,8 @@ import pytest
 from dgacrl import keys
 from dgacrl.cli import main
 from dgacrl.config import ImproveConfig
-from dgacrl.improve.proposer import (
-    AffordanceProposer,
-    InteractionCriterion,
-    scene_objects,
-)
+from dgacrl.improve.affordances import InteractionCriterion, scene_objects
+from dgacrl.improve.proposer import AffordanceProposer
 from tests.test_improve import PROFILE
 from tests.test_pretrain import TINY
 

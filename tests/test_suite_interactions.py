@@ -19,7 +19,8 @@ from dgacrl.envs.tasks.suite_interactions import (
     OpenDrawerConfig,
 )
 from dgacrl.experts import EXPERTS, make_expert
-from dgacrl.improve.proposer import AffordanceProposer, scene_instruction
+from dgacrl.improve.affordances import scene_instruction
+from dgacrl.improve.proposer import AffordanceProposer
 from tests.helpers import expert_episode
 
 NAMES = sorted(SUITE_INTERACTIONS)

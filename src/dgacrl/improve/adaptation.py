@@ -44,12 +44,8 @@ from dgacrl.data.episode import (
 )
 from dgacrl.experts.human_recorder import next_index, rollout
 from dgacrl.improve.precontact import AdaptationController, PreContactConfig
-from dgacrl.improve.proposer import (
-    AffordanceProposer,
-    InstructionProposer,
-    InteractionCriterion,
-    NoProposalError,
-)
+from dgacrl.improve.affordances import InstructionProposer, InteractionCriterion
+from dgacrl.improve.proposer import AffordanceProposer, NoProposalError
 
 SOURCE = "adaptation"
 #: the Box scene (Box and its atomic interactions)
@@ -114,7 +110,7 @@ def adaptation_scenes(embodiment: str, vocab=None) -> list[str]:
     corpus the Franka explores the Box scene only, as before. Raises ``ValueError`` naming what to
     configure when none is covered."""
     from dgacrl.envs.registry import TASKS
-    from dgacrl.improve.proposer import interaction_instructions
+    from dgacrl.improve.affordances import interaction_instructions
 
     runs = [t for t in scene_tasks() if embodiment in TASKS[t][1]]
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from dgacrl import keys
 from dgacrl.experts.waypoints import Phase, WaypointExpert
-from dgacrl.improve.proposer import ContactTarget, scene_objects
+from dgacrl.improve.affordances import ContactTarget, scene_objects
 
 
 @dataclass(frozen=True)

@@ -239,7 +239,7 @@ SUITE_INTERACTIONS = {
     "pick_sock": (PickSockTask, PickSockConfig), "press_button": (PressButtonTask, PressButtonConfig),
     "close_lid": (CloseLidTask, CloseLidConfig), "open_door": (OpenDoorTask, OpenDoorConfig),
 }
-#: name -> (``improve.proposer.SCENE_INTERACTIONS`` entry, object category) it stands for; the instruction
+#: name -> (``improve.affordances.SCENE_INTERACTIONS`` entry, object category) it stands for; the instruction
 #: is ``scene_instruction(*AFFORDANCE_OF[name])`` (checked in tests/test_suite_interactions.py)
 AFFORDANCE_OF = {"open_drawer": ("open", "drawer"), "close_drawer": ("close", "drawer"), "pick_sock": ("pick", "sock"),
                  "press_button": ("press", "button"), "close_lid": ("close", "lid"), "open_door": ("open", "door")}
