@@ -136,6 +136,7 @@ def test_dgac_ground_truth_tool(pretrained, tmp_path):
         assert row["variants"]["original"]["pred_value"] is None
         assert row["replay_exact"]  # restoring the snapshot and replaying the policy's chunk is exact
         assert all(isinstance(v["success"], bool) for v in row["variants"].values())
+        assert all(-1.5 <= v["real_value"] <= 1.5 for v in row["variants"].values())
     with pytest.raises(FileNotFoundError, match="has no iteration 3"):
         gt.main([str(out), "--iteration", "3"])
 

@@ -25,6 +25,7 @@ them); ``--top-k``, ``--delta-s``, ``--delta-v`` override them. Usage::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from dataclasses import replace
@@ -106,11 +107,13 @@ class Episode:
             self.actions.append(self.actions[-1])
 
 
-def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int) -> dict:
+@torch.no_grad()
+def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int, value=None) -> dict:
     """From ``snapshot`` = (env state, history frames, observation): play ``chunk [H, 20]`` open loop, then
     ``actor`` to the episode's end (its noise reseeded with ``seed``). Returns ``{"success", "subgoal"}``
-    (subgoal at the chunk's end) and, privately, ``"_played"`` / ``"_obs"``: the steps of the chunk played and
-    the observation after them."""
+    (subgoal at the chunk's end), with ``value`` also ``"real_value"``: V of the state the chunk really
+    reached (what V(f(o, a)) predicts), and, privately, ``"_played"`` / ``"_obs"``: the steps of the chunk
+    played and the observation after them."""
     base = env.unwrapped
     state, frames, obs = snapshot
     base.restore(state)
@@ -127,11 +130,17 @@ def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int) -> dict:
         if done:
             break
     subgoal, chunk_obs = int(info.get(keys.SUBGOAL, 0)), obs
+    real_value = None
+    if value is not None:
+        reached = copy.copy(actor.history)
+        reached.frames = list(actor.history.frames)
+        reached.push(chunk_obs)
+        real_value = float(value(reached.context()))
     while not done:
         obs, _, terminated, truncated, info = env.step(actor.act(obs))
         done = terminated or truncated or bool(info[keys.INVALID])
     return {"success": bool(info[keys.SUCCESS]) and not bool(info[keys.INVALID]), "subgoal": subgoal,
-            "_played": played, "_obs": chunk_obs}
+            "real_value": real_value, "_played": played, "_obs": chunk_obs}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -215,7 +224,7 @@ def main(argv: list[str] | None = None) -> dict:
             cseed = int(rng.integers(2**31))
             for name, j in picks.items():
                 chunk = wins[keys.ACTION_CHUNK][i].numpy() if j is None else chunks[j]
-                out = counterfactual(env, actor, ep.snapshots[steps[i]], chunk, cseed)
+                out = counterfactual(env, actor, ep.snapshots[steps[i]], chunk, cseed, models["value"])
                 played, obs_end = out.pop("_played"), out.pop("_obs")
                 if j is None:  # the policy's own chunk replays the recorded episode exactly (a self-check)
                     t_end = min(steps[i] + played, len(ep.frames) - 1)
@@ -242,18 +251,21 @@ def _all(ds: EpisodeWindows):
     return ds.__getitems__(torch.arange(len(ds)))
 
 
-def within_state_ranking(rows: list[dict]) -> dict:
+def within_state_ranking(rows: list[dict], key: str = "pred_value") -> dict:
     """Pairs of executed candidates of the same state with different realized outcomes: the fraction where
-    the successful one has the higher V(f(o, a)) (0.5 = chance; what ``max`` selection relies on)."""
+    the successful one has the higher ``key`` (0.5 = chance). ``pred_value`` V(f(o, a)) is what ``max``
+    selection relies on; ``real_value`` (V of the state really reached) separates V's share from f's."""
     right = pairs = 0
     for r in rows:
         cands = [r["variants"][v] for v in VARIANTS if v != "original"]
         for i, a in enumerate(cands):
             for b in cands[i + 1:]:
-                if a["success"] != b["success"] and a["pred_value"] != b["pred_value"]:
+                if a.get(key) is None or b.get(key) is None:
+                    continue
+                if a["success"] != b["success"] and a[key] != b[key]:
                     pairs += 1
                     win, lose = (a, b) if a["success"] else (b, a)
-                    right += win["pred_value"] > lose["pred_value"]
+                    right += win[key] > lose[key]
     return {"pairs": pairs, "correct": right / pairs if pairs else float("nan")}
 
 
@@ -278,6 +290,7 @@ def summarize(rows: list[dict]) -> dict:
         label = np.array([r["variants"][v]["success"] for r in sel for v in VARIANTS if v != "original"], bool)
         block["value_auc"] = roc_auc(score, label) if len(score) else float("nan")
         block["value_within_state"] = within_state_ranking(sel)
+        block["real_value_within_state"] = within_state_ranking(sel, "real_value")
         out[subset] = block
     return out
 
