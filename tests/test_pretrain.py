@@ -33,7 +33,7 @@ def test_pretrain_writes_metrics_bundle_and_resumes(corpus, tmp_path):
     out = tmp_path / "run"
     _pretrain(corpus, out, 10)
     m = json.loads((out / "metrics.json").read_text())
-    assert set(m["dynamics"]) >= {"model_error", "copy_last_error", "constant_velocity_error"}
+    assert set(m["dynamics"]) >= {"model_error", "copy_last_error", "constant_velocity_error", "shuffled_action_error"}
     assert set(m["value"]) >= {"auc", "spearman"}
     assert set(m["policy"]) >= {"success_rate", "mean_action_success_rate", "episodes"} and m["policy"]["episodes"] == 2
     assert m["throughput"]["steps"] == 10 and m["throughput"]["joint_train_samples_per_s"] > 0

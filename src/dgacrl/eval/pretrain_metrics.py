@@ -2,7 +2,8 @@
 
 - dynamics: mean error (m) of the predicted point positions at t+H-1 given the true action chunk, vs. two
   baselines in the same run — "nothing moves" (copy the last frame) and "constant velocity" (each point
-  continues its last observed velocity).
+  continues its last observed velocity) — and given another window's action chunk (same noise): how much
+  the prediction depends on the action at all (what DGAC's ranking of candidate chunks needs).
 - value: ROC-AUC of V separating late states of successful vs. failed episodes, and the Spearman
   correlation of V with (normalized) time along successful episodes.
 - policy: closed-loop success on a task vs. the mean-action policy.
@@ -30,13 +31,18 @@ def roc_auc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
 @torch.no_grad()
 def dynamics_metrics(dynamics, ds: EpisodeWindows, max_windows: int = 512, seed: int = 0,
                      moving_threshold: float = 0.01, batch_size: int = 128) -> dict:
-    """Endpoint errors of f vs. copy-last and constant-velocity baselines on windows of ``ds``."""
+    """Endpoint errors of f vs. copy-last and constant-velocity baselines on windows of ``ds``, and of f given
+    the action chunk of the next window in the batch (``shuffled_action_error``; the same noise)."""
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(ds), generator=g)[:max_windows]
-    model_err, copy_err, cv_err, moved = [], [], [], []
+    model_err, copy_err, cv_err, moved, shuf_err = [], [], [], [], []
     for chunk in idx.split(batch_size):
         b = ds.__getitems__(chunk)
-        _, P_hat = dynamics.predict(b, b[keys.ACTION_CHUNK][:, None])
+        B = b.batch_size[0]
+        noise = (torch.randn(B, 1, dynamics.Lz, dynamics.D, generator=g),
+                 torch.randn(B, 1, dynamics.Lp, dynamics.Hp, 3, generator=g))
+        _, P_hat = dynamics.predict(b, b[keys.ACTION_CHUNK][:, None], noise=noise)
+        _, P_shuf = dynamics.predict(b, b[keys.ACTION_CHUNK].roll(1, dims=0)[:, None], noise=noise)
         P_true = b[keys.FUTURE_POINTS][..., -1, :]  # [B, Lp, 3] positions at t+H-1
         last, prev = b[keys.POINTS][..., -1, :], b[keys.POINTS][..., -2, :] if b[keys.POINTS].shape[-2] > 1 \
             else b[keys.POINTS][..., -1, :]
@@ -44,20 +50,21 @@ def dynamics_metrics(dynamics, ds: EpisodeWindows, max_windows: int = 512, seed:
         horizon = (torch.minimum(b[keys.STEP] + ds.cfg.chunk - 1, ds.ep_len[b[keys.EPISODE]] - 1)
                    - b[keys.STEP]).float()[:, None, None]
         model_err.append((P_hat[:, 0, ..., -1, :] - P_true).norm(dim=-1).mean(-1))
+        shuf_err.append((P_shuf[:, 0, ..., -1, :] - P_true).norm(dim=-1).mean(-1))
         copy_err.append((last - P_true).norm(dim=-1).mean(-1))
         cv_err.append((last + horizon * (last - prev) - P_true).norm(dim=-1).mean(-1))
         moved.append((P_true - last).norm(dim=-1).max(-1).values > moving_threshold)
-    m, c, v, mv = (torch.cat(x) for x in (model_err, copy_err, cv_err, moved))
+    m, c, v, mv, sh = (torch.cat(x) for x in (model_err, copy_err, cv_err, moved, shuf_err))
 
     def summary(mask):
         if mask.sum() == 0:
             return {"model_error": float("nan"), "copy_last_error": float("nan"),
-                    "constant_velocity_error": float("nan"), "windows": 0}
-        me, ce, ve = float(m[mask].mean()), float(c[mask].mean()), float(v[mask].mean())
+                    "constant_velocity_error": float("nan"), "shuffled_action_error": float("nan"), "windows": 0}
+        me, ce, ve, se = (float(x[mask].mean()) for x in (m, c, v, sh))
         best = min(ce, ve)
         return {"model_error": me, "copy_last_error": ce, "constant_velocity_error": ve,
                 "improvement_over_best_baseline": 1.0 - me / best if best > 0 else float("nan"),
-                "windows": int(mask.sum())}
+                "shuffled_action_error": se, "windows": int(mask.sum())}
 
     out = summary(torch.ones_like(mv))
     out["moving"] = summary(mv)
