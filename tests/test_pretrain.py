@@ -42,6 +42,12 @@ def test_pretrain_writes_metrics_bundle_and_resumes(corpus, tmp_path):
     assert any((out / "logs" / "csv").rglob("metrics.csv"))
     models, info = load_bundle(out / "models.pt")
     assert info["window"].history == 4 and info["window"].chunk == 4 and len(info["vocab"]) == 1
+    # tools/eval_dynamics.py reads the same figures from the bundle and the corpus
+    import tools.eval_dynamics as eval_dynamics
+
+    again = eval_dynamics.main([str(out / "models.pt"), "--data", str(corpus), "--val-fraction", "0.34",
+                                "--windows", "64"])
+    assert again["windows"] > 0 and again["shuffled_action_error"] >= 0 and "moving" in again
     # an interrupted/continued run resumes from last.ckpt: asking for 15 steps trains 5 more
     _pretrain(corpus, out, 15)
     m2 = json.loads((out / "metrics.json").read_text())
