@@ -143,6 +143,30 @@ def counterfactual(env, actor, snapshot, chunk: np.ndarray, seed: int, value=Non
             "real_value": real_value, "_played": played, "_obs": chunk_obs}
 
 
+def evaluate_state(env, actor, transform: DGACTransform, value, ep: Episode, step: int, win, ref,
+                   rng: np.random.Generator) -> dict:
+    """One failed state: DGAC's ``N`` candidates for window ``win [1]`` (reference ``ref [1]``), then the
+    policy's own chunk and the max / median / min / random candidates executed from ``ep``'s snapshot at
+    ``step`` (``counterfactual``, one continuation seed for all). ``{"step", "replay_exact", "variants"}``."""
+    chunks, values, _ = transform.candidates(win, ref)
+    chunks, values = chunks[0].numpy(), values[0].numpy()
+    order = np.argsort(values)
+    picks = {"original": None, "max": int(order[-1]), "median": int(order[len(order) // 2]),
+             "min": int(order[0]), "random": int(rng.integers(len(values)))}
+    row = {"step": step, "variants": {}}
+    cseed = int(rng.integers(2**31))
+    for name, j in picks.items():
+        chunk = win[keys.ACTION_CHUNK][0].numpy() if j is None else chunks[j]
+        out = counterfactual(env, actor, ep.snapshots[step], chunk, cseed, value)
+        played, obs_end = out.pop("_played"), out.pop("_obs")
+        if j is None:  # the policy's own chunk replays the recorded episode exactly (a self-check)
+            t_end = min(step + played, len(ep.frames) - 1)
+            row["replay_exact"] = all(np.array_equal(obs_end[k], ep.frames[t_end][k]) for k in obs_end)
+        out["pred_value"] = None if j is None else float(values[j])
+        row["variants"][name] = out
+    return row
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path, help="a finished (or past iteration k's fine-tuning) dgacrl improve run")
@@ -214,23 +238,8 @@ def main(argv: list[str] | None = None) -> dict:
             ref = rel[keys.RETRIEVED_INDEX][i : i + 1]
             if int(ref) < 0:
                 continue
-            chunks, values, _ = transform.candidates(wins[i : i + 1], ref)
-            chunks, values = chunks[0].numpy(), values[0].numpy()
-            order = np.argsort(values)
-            picks = {"original": None, "max": int(order[-1]), "median": int(order[len(order) // 2]),
-                     "min": int(order[0]), "random": int(rng.integers(len(values)))}
-            row = {"episode": args.seed + e, "step": steps[i], "recoverable": bool(rec[i]),
-                   "similarity": float(rel[keys.SIMILARITY][i]), "variants": {}}
-            cseed = int(rng.integers(2**31))
-            for name, j in picks.items():
-                chunk = wins[keys.ACTION_CHUNK][i].numpy() if j is None else chunks[j]
-                out = counterfactual(env, actor, ep.snapshots[steps[i]], chunk, cseed, models["value"])
-                played, obs_end = out.pop("_played"), out.pop("_obs")
-                if j is None:  # the policy's own chunk replays the recorded episode exactly (a self-check)
-                    t_end = min(steps[i] + played, len(ep.frames) - 1)
-                    row["replay_exact"] = all(np.array_equal(obs_end[k], ep.frames[t_end][k]) for k in obs_end)
-                out["pred_value"] = None if j is None else float(values[j])
-                row["variants"][name] = out
+            row = evaluate_state(env, actor, transform, models["value"], ep, steps[i], wins[i : i + 1], ref, rng)
+            row.update(episode=args.seed + e, recoverable=bool(rec[i]), similarity=float(rel[keys.SIMILARITY][i]))
             rows.append(row)
         print(f"episode {e}: failed, {len(steps)} states, {int(rec.sum())} recoverable; {len(rows)} evaluated so far",
               flush=True)
