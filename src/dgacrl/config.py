@@ -8,12 +8,17 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 
 
-def _check_embodiments(task: str, embodiments: list[str]) -> None:
+def _task_embodiments(task: str) -> tuple[str, ...]:
+    """The embodiments ``task`` runs on (``envs.registry.TASKS``); an unknown task raises naming the known."""
     from dgacrl.envs.registry import TASKS
 
     if task not in TASKS:
         raise ValueError(f"Unknown task={task!r}; choose one of {sorted(TASKS)}.")
-    allowed = TASKS[task][1]
+    return TASKS[task][1]
+
+
+def _check_embodiments(task: str, embodiments: list[str]) -> None:
+    allowed = _task_embodiments(task)
     bad = [e for e in embodiments if e not in allowed]
     if bad or not embodiments:
         raise ValueError(f"embodiments={list(embodiments)} invalid for task={task!r}; choose from {allowed}.")
@@ -376,11 +381,10 @@ class ImproveConfig:
         from dgacrl.improve.methods import get_method
         from dgacrl.improve.rollouts import EVAL_SEED_BASE
 
-        if self.task not in TASKS:
-            raise ValueError(f"Unknown task={self.task!r}; choose one of {sorted(TASKS)}.")
-        if self.robot not in TASKS[self.task][1]:
+        robots = _task_embodiments(self.task)
+        if self.robot not in robots:
             raise ValueError(f"task={self.task!r} does not run on robot={self.robot!r}; choose robot from "
-                             f"{list(TASKS[self.task][1])} (docs/tasks.md lists each task's robot).")
+                             f"{list(robots)} (docs/tasks.md lists each task's robot).")
         get_method(self.method)
         if self.pretrained is None:  # the corpus must show the task, or BC and eval have no instruction
             human = self._human_config()
