@@ -234,14 +234,20 @@ class DGACTransform(Transform):
         return tensordict
 
     # --- Alg. 1 on one chunk -----------------------------------------------------------------------------
+    def _bank_on(self, device: torch.device) -> TensorDict:
+        """The reference bank on ``device`` (moved there once and kept); raises if none was set."""
+        if self._bank is None:
+            raise RuntimeError(f"{EMPTY_BANK} (call set_reference(succ_windows) first).")
+        if self._bank.device != device:
+            self._bank = self._bank.to(device)
+        return self._bank
+
     def _autocast(self):
         device = next(self.policy.parameters()).device
         return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
 
     def _correct(self, td: TensorDictBase) -> dict[str, Tensor]:
-        cfg, bank = self.cfg, self._bank
-        if bank.device != td.device:
-            bank = self._bank = bank.to(td.device)
+        cfg, bank = self.cfg, self._bank_on(td.device)
         original = td.get(keys.ORIGINAL_ACTION, td[keys.ACTION_CHUNK])  # idempotent on relabeled windows
         with self._autocast():
             v_t = self.value(td).float()  # V(o_t) [b]
@@ -271,11 +277,8 @@ class DGACTransform(Transform):
         ``(chunks [R, N, H, 20], values [R, N], u [R])``, all ``N`` candidates (1 for ``reference``) with
         ``V(o^_{t+H-1})`` and the uniforms of random selection. ``_repair`` selects from these; analysis
         tools (``tools/dgac_ground_truth.py``) read them all. Draws from the transform's generator."""
-        cfg, bank, dev = self.cfg, self._bank, td.device
-        if bank is None:
-            raise RuntimeError(f"{EMPTY_BANK} (call set_reference(succ_windows) first).")
-        if bank.device != dev:
-            bank = self._bank = bank.to(dev)
+        cfg, dev = self.cfg, td.device
+        bank = self._bank_on(dev)
         n = 1 if self.mode == "reference" else cfg.n_candidates
         p, f = self.policy, self.dynamics
         noise = C.draw_noise(self._generator, td.batch_size[0], n, (p.horizon, p.action_dim), (f.Lz, f.D),
