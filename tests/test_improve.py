@@ -140,13 +140,3 @@ def test_dgac_ground_truth_tool(pretrained, tmp_path):
     with pytest.raises(FileNotFoundError, match="has no iteration 3"):
         gt.main([str(out), "--iteration", "3"])
 
-
-def test_roc_auc():
-    import numpy as np
-
-    from tools.dgac_ground_truth import roc_auc
-
-    assert roc_auc(np.array([0.9, 0.8, 0.1]), np.array([True, True, False])) == 1.0
-    assert roc_auc(np.array([0.1, 0.2, 0.9]), np.array([True, False, False])) == 0.0
-    assert roc_auc(np.array([0.5, 0.5]), np.array([True, False])) == 0.5
-    assert np.isnan(roc_auc(np.array([0.5]), np.array([True])))

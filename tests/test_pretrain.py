@@ -97,3 +97,15 @@ def test_nan_loss_names_step_and_term(corpus):
     batch["value_target"][:] = float("nan")
     with pytest.raises(NonFiniteLossError, match=r"train step 0: loss term 'loss_mse'"):
         module.training_step(batch, 0)
+
+
+def test_roc_auc():
+    """P(positive scores above negative ones), ties one half; NaN without both classes."""
+    import numpy as np
+
+    from dgacrl.eval.pretrain_metrics import roc_auc
+
+    assert roc_auc(np.array([0.9, 0.8]), np.array([0.1])) == 1.0
+    assert roc_auc(np.array([0.1]), np.array([0.2, 0.9])) == 0.0
+    assert roc_auc(np.array([0.5]), np.array([0.5])) == 0.5
+    assert np.isnan(roc_auc(np.array([0.5]), np.array([])))

@@ -35,40 +35,28 @@ import numpy as np
 import torch
 
 from dgacrl import keys
-from dgacrl.config import ImproveConfig
 from dgacrl.data.episode import episode_from_steps, make_meta
-from dgacrl.data.experience import ExperienceStore
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac import DGACConfig, DGACTransform
+from dgacrl.eval.pretrain_metrics import roc_auc
 from dgacrl.eval.stats import wilson_interval
-from dgacrl.improve.loop import _env, _fingerprint, _instruction
+from dgacrl.improve.loop import _env, _instruction, open_store, read_run
 from dgacrl.improve.rollouts import make_actor
 from dgacrl.train.bundle import load_bundle
 
 VARIANTS = ("original", "max", "median", "min", "random")
 
 
-def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
-    """P(score of a positive > score of a negative), ties count half; NaN without both classes."""
-    pos, neg = score[label], score[~label]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    diff = pos[:, None] - neg[None, :]
-    return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
-
-
 def load_iteration(run: Path, k: int):
     """``(cfg, models, info, guidance, D_succ episodes, D_fail episodes)`` of iteration ``k`` of ``run``."""
-    stages = json.loads((run / "stages.json").read_text())
-    conf = stages["config"]
+    cfg, done = read_run(run)
     fv = run / f"iter{k}" / "fv.pt"
     if not fv.is_file():
         raise FileNotFoundError(f"{fv} is missing: run {run} has no iteration {k} (a loop method, finished "
                                 "past its fine-tuning step, is needed).")
-    cfg = ImproveConfig(task=conf["task"], robot=conf["robot"], method=conf["method"], seed=conf["seed"], out=str(run))
     models, info = load_bundle(fv)
-    guidance = 1.0 if k == 1 else stages["done"][f"iter{k - 1}"]["guidance"]
-    store = ExperienceStore.open(run / "store", _fingerprint(cfg, info))
+    guidance = 1.0 if k == 1 else done[f"iter{k - 1}"]["guidance"]
+    store = open_store(cfg, info)
     try:
         sources = ("demo",) + tuple(f"rollout_iter{j}" for j in range(1, k + 1))
         succ = store.episodes("success", sources=sources, require=True)
@@ -297,7 +285,7 @@ def summarize(rows: list[dict]) -> dict:
             block[f"max_vs_{v}"] = {"wins": wins, "losses": losses}
         score = np.array([r["variants"][v]["pred_value"] for r in sel for v in VARIANTS if v != "original"])
         label = np.array([r["variants"][v]["success"] for r in sel for v in VARIANTS if v != "original"], bool)
-        block["value_auc"] = roc_auc(score, label) if len(score) else float("nan")
+        block["value_auc"] = roc_auc(score[label], score[~label]) if len(score) else float("nan")
         block["value_within_state"] = within_state_ranking(sel)
         block["real_value_within_state"] = within_state_ranking(sel, "real_value")
         out[subset] = block

@@ -11,7 +11,6 @@ With ``--data`` the validation split of ``dgacrl pretrain`` (same fraction and s
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -40,13 +39,9 @@ def main(argv: list[str] | None = None) -> dict:
         _, val = split_episodes(list_episodes(args.data), args.val_fraction, 0)
         episodes, where = val, f"{len(val)} validation episodes of {args.data}"
     else:
-        from dgacrl.config import ImproveConfig
-        from dgacrl.data.experience import ExperienceStore
-        from dgacrl.improve.loop import _fingerprint
+        from dgacrl.improve.loop import open_store, read_run
 
-        conf = json.loads((args.store / "stages.json").read_text())["config"]
-        cfg = ImproveConfig(task=conf["task"], robot=conf["robot"], out=str(args.store))
-        store = ExperienceStore.open(args.store / "store", _fingerprint(cfg, info))
+        store = open_store(read_run(args.store)[0], info)
         try:
             episodes = store.episodes("success") + store.episodes("fail")
         finally:

@@ -64,6 +64,27 @@ class Stages:
         return result
 
 
+def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
+    """A ``dgacrl improve`` run directory's ``(cfg, done)`` from its ``stages.json``: ``cfg`` carries the run's
+    task, robot, method and seed (``out`` = ``run``; other settings are ``ImproveConfig``'s defaults, which
+    stages.json does not record), ``done`` the finished stages' results. For analysis tools."""
+    path = Path(run) / "stages.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: {run} is not a `dgacrl improve` run directory.")
+    state = json.loads(path.read_text())
+    c = state["config"]
+    return ImproveConfig(task=c["task"], robot=c["robot"], method=c["method"], seed=c["seed"], out=str(run)), \
+        state["done"]
+
+
+def open_store(cfg: ImproveConfig, info: dict):
+    """The experience store of the run at ``cfg.out`` (``ExperienceStore.open`` with the run's fingerprint;
+    refused while the run itself holds it)."""
+    from dgacrl.data.experience import ExperienceStore
+
+    return ExperienceStore.open(Path(cfg.out) / "store", _fingerprint(cfg, info))
+
+
 def _trainer_cfg(cfg: ImproveConfig):
     return replace(cfg.trainer, batch_size=cfg.profile.batch_size)
 
