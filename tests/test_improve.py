@@ -137,6 +137,10 @@ def test_dgac_ground_truth_tool(pretrained, tmp_path):
         assert row["replay_exact"]  # restoring the snapshot and replaying the policy's chunk is exact
         assert all(isinstance(v["success"], bool) for v in row["variants"].values())
         assert all(-1.5 <= v["real_value"] <= 1.5 for v in row["variants"].values())
+    again = gt.main([str(out), "--summarize", str(tmp_path / "gt.json")])  # the figures again, from the rows
+    figures = {k: v for k, v in again.items() if k != "rows"}  # (json: NaN figures compare equal as text)
+    assert json.dumps(figures, sort_keys=True) == json.dumps({k: saved[k] for k in figures}, sort_keys=True)
+    assert set(figures) == {"all", "recoverable"}
     with pytest.raises(FileNotFoundError, match="has no iteration 3"):
         gt.main([str(out), "--iteration", "3"])
 

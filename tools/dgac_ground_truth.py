@@ -172,7 +172,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--work", type=Path, default=None, help="directory for --finetune-steps (default: next to --out)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    ap.add_argument("--summarize", type=Path, default=None,
+                    help="only print the figures of a JSON this tool wrote (its rows), running nothing")
     args = ap.parse_args(argv)
+    if args.summarize is not None:
+        saved = json.loads(args.summarize.read_text())
+        summary = summarize(saved["rows"])
+        print(json.dumps(summary, indent=1))
+        return {**summary, "rows": saved["rows"]}
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
 
@@ -266,6 +273,24 @@ def within_state_ranking(rows: list[dict], key: str = "pred_value") -> dict:
     return {"pairs": pairs, "correct": right / pairs if pairs else float("nan")}
 
 
+def real_value_figures(rows: list[dict]) -> dict:
+    """With ``real_value`` recorded: success when picking, per state, the executed candidate whose really
+    reached state has the best / worst V, and the correlation of V(f(o, a)) with that V across all executed
+    candidates and (mean) among the candidates of one state."""
+    cands = [[r["variants"][v] for v in VARIANTS if v != "original"] for r in rows]
+    cands = [c for c in cands if all(x.get("real_value") is not None for x in c)]
+    if not cands:
+        return {}
+    best = np.mean([max(c, key=lambda x: x["real_value"])["success"] for c in cands])
+    worst = np.mean([min(c, key=lambda x: x["real_value"])["success"] for c in cands])
+    pred = np.array([[x["pred_value"] for x in c] for c in cands])
+    real = np.array([[x["real_value"] for x in c] for c in cands])
+    within = [np.corrcoef(p, q)[0, 1] for p, q in zip(pred, real, strict=True) if p.std() > 0 and q.std() > 0]
+    return {"best_real_value_pick": float(best), "worst_real_value_pick": float(worst),
+            "pred_real_correlation": float(np.corrcoef(pred.ravel(), real.ravel())[0, 1]),
+            "pred_real_correlation_within_state": float(np.mean(within)) if within else float("nan")}
+
+
 def summarize(rows: list[dict]) -> dict:
     """Success per variant (all evaluated states and the recoverable subset), paired max-vs-X wins/losses,
     ROC-AUC of V(f(o, a)) for the realized success over the executed candidates."""
@@ -288,6 +313,7 @@ def summarize(rows: list[dict]) -> dict:
         block["value_auc"] = roc_auc(score[label], score[~label]) if len(score) else float("nan")
         block["value_within_state"] = within_state_ranking(sel)
         block["real_value_within_state"] = within_state_ranking(sel, "real_value")
+        block.update(real_value_figures(sel))
         out[subset] = block
     return out
 
