@@ -12,4 +12,5 @@ seed: 5000000      # first rollout seed (>= 1,000,000; disjoint from training, e
 out: null          # default: RUN/probe.json, or probe.json next to the bundle
 threads: 1         # torch threads per process
 workers: 2         # processes the episodes are split over (fork; one core each)
+dump: null         # also write the per-state records with V's inputs (FILE.pt; tools/value_ranking.py)
 reference_frame: null  # DGAC's reference frame, failed | absolute (docs/dgac.md); null: the run's dgac setting

@@ -31,7 +31,7 @@ from dgacrl.models.synthetic import synthetic_windows
 
 torch.set_num_threads(1)
 
-from tests.model_helpers import TINY, tiny_models
+from tests.model_helpers import TINY, randomize_zero_inits, tiny_models
 
 
 @pytest.fixture(scope="module")
@@ -544,3 +544,27 @@ def test_print_cpu_preset_throughput() -> None:
         dt = time.perf_counter() - t0
         lines.append(f"{name}: {dt * 1e3:.0f} ms fwd+bwd @ B=32, {32 / dt:.0f} samples/s")
     print("\ncpu preset, 1 thread: " + "; ".join(lines))
+
+
+def test_value_relative_effector_reads_the_hand_relative_to_each_object() -> None:
+    """``value.relative_effector``: zero-initialized, it starts as the same function as without it; trained
+    weights make V depend on where the hand is relative to the objects, also for predicted states [B, N]."""
+    base, td = tiny_models(randomize=False)
+    models, _ = tiny_models(randomize=False, value={"relative_effector": True})
+    state = {k: v for k, v in base.value.state_dict().items()}
+    models.value.load_state_dict(state, strict=False)
+    models.value.fit_relative(td)
+    assert torch.allclose(models.value(td), base.value(td), atol=1e-6)  # zero-init: the same V
+    rel = models.value.relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST])
+    assert rel.shape == (8, TINY.max_tokens + TINY.n_points // 2, 8)
+    hand0 = td[keys.WRIST][:, None, :3] - td[keys.TOKENS][:, :, :3]
+    assert torch.allclose(rel[:, : TINY.max_tokens, :3], hand0)
+    randomize_zero_inits(models)
+    moved = td.clone()
+    moved[keys.WRIST][:, :3] += 0.05  # the hand moves, nothing else
+    v, v_moved = models.value(td), models.value(moved)
+    assert (v - v_moved).abs().max() > 0
+    both = models.value.predict_from(*(torch.stack([td[k], moved[k]], 1) for k in
+                                       (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST)),
+                                     instruction_id=td[keys.INSTRUCTION_ID][:, None].expand(8, 2))
+    assert torch.allclose(both, torch.stack([v, v_moved], 1), atol=1e-5)

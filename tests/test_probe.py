@@ -79,6 +79,33 @@ def test_probe_bundle_end_to_end(tiny, tmp_path):
     assert res["settings"]["bundle"] == str(tiny / "models.pt") and res["settings"]["seed"] == 5_000_000
 
 
+def test_probe_dump_keeps_what_v_scored(tiny, tmp_path):
+    """``dump=FILE``: per state V's inputs of the reached and the predicted states; V of them reproduces the
+    probe's own ``v_of_real`` / ``v_of_f`` (what tools/value_ranking.py relies on)."""
+    import torch
+
+    from dgacrl import keys
+    from dgacrl.train.bundle import load_bundle
+
+    dump = tmp_path / "dump.pt"
+    main(["probe", f"bundle={tiny / 'models.pt'}", f"data={tiny / 'human'}", "states=2", "candidates=3",
+          "per_episode=2", f"out={tmp_path / 'p.json'}", f"dump={dump}", f"hydra.run.dir={tmp_path}/hydra"])
+    data = P.load_dump(dump)
+    assert len(data["records"]) == 2 and data["settings"]["states"] == 2
+    value = load_bundle(tiny / "models.pt")[0]["value"].eval()
+    for r in data["records"]:
+        assert r["success"].shape == (3,) and len(r["kinds"]) == 3
+        for which, saved in (("reached", r["v_of_real"]), ("predicted", r["v_of_f"])):
+            s = r[which]
+            with torch.no_grad():
+                v = value.predict_from(s[keys.TOKENS], s[keys.TOKEN_MASK], s[keys.POINTS], s[keys.POINT_VISIBLE],
+                                       s[keys.WRIST], instruction_id=s.get(keys.INSTRUCTION_ID), lang=s.get(keys.LANG))
+            assert torch.allclose(v.float(), saved.float(), atol=1e-4), which
+    (tmp_path / "bad.pt").write_bytes(b"not a dump")
+    with pytest.raises(ValueError, match="dump=FILE"):
+        P.load_dump(tmp_path / "bad.pt")
+
+
 def test_probe_summary_on_the_loop_models(tiny, monkeypatch):
     """What the loop calls per iteration: the models in memory, D_succ episodes, the Franka env (episodes
     cut to 40 steps to keep the test short)."""

@@ -35,3 +35,5 @@ value:
   points_per_token: 4
   gamma: 0.98        # must equal the discount of value_target (the window config)
   td_weight: 0.0     # 10 when deployed (paper "Training Details"), 0 during pretraining
+  relative_effector: true  # hands relative to each object per state token (docs/deviations.md; false: the paper's)
+  point_frames: 1    # V reads the points' current positions only (docs/deviations.md; null: all H', the paper's)

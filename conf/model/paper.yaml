@@ -34,3 +34,5 @@ value:
   points_per_token: 1
   gamma: 0.98        # not in paper; must equal the discount of value_target
   td_weight: 0.0     # 10 when deployed on robots
+  relative_effector: true  # not in paper: hands relative to each object per state token (docs/deviations.md)
+  point_frames: 1    # not in paper: V reads the points' current positions only (docs/deviations.md)

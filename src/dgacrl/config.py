@@ -526,6 +526,8 @@ class ProbeConfig:
     workers: int = 2  # processes the episodes are split over (one torch thread each; 2 cores: 2)
     #: DGAC's reference frame (DGACConfig.reference_frame: failed | absolute); None: the run's dgac setting
     reference_frame: str | None = None
+    #: also write the per-state records with V's inputs here (``eval.probe.write_dump``; tools/value_ranking.py)
+    dump: str | None = None
 
     def validate(self) -> "ProbeConfig":
         import os

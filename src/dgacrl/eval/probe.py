@@ -58,6 +58,9 @@ OFFSET_RANGE = (0.02, 0.05)
 MOVING = 0.01
 #: the most reference windows DGAC's bank holds in the probe (evenly subsampled beyond)
 MAX_BANK = 4000
+#: the keys of a state V reads (``ValueModel.forward``), kept per candidate by ``keep_states``
+VALUE_INPUTS = (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST, keys.INSTRUCTION_ID,
+                keys.LANG)
 
 
 # --- policies that can be snapshot and continued ------------------------------------------------------
@@ -302,6 +305,10 @@ class StateRecord:
     disp_true: dict[str, np.ndarray]  # group -> [K] true endpoint displacement from o_t (mean over points) =
     #                                   the error of copying o_t's points (copy-last)
     disp_pred: dict[str, np.ndarray]  # group -> [K] predicted displacement
+    #: V's inputs for the states the chunks really reached (``reached``, t+H-1) and for f's predictions of
+    #: them (``predicted``: tokens, mask, points, visible, wrist of ``score_candidates``), ``[K]`` each, plain
+    #: tensors; kept only with ``run_probe(keep_states=True)`` (``dgacrl probe dump=FILE``)
+    states: dict[str, dict[str, Tensor]] | None = None
 
 
 def _group_figures(p_now: Tensor, p_true: Tensor, p_hat: Tensor, rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -318,7 +325,7 @@ def _group_figures(p_now: Tensor, p_true: Tensor, p_hat: Tensor, rows: np.ndarra
 @torch.no_grad()
 def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: int, win: TensorDictBase,
                 ref: int, recoverable: bool, k: int, rng: np.random.Generator,
-                generator: torch.Generator) -> StateRecord:
+                generator: torch.Generator, keep_states: bool = False) -> StateRecord:
     """State ``step`` of ``ep`` (window ``win [1]`` of the recorded episode, bank reference ``ref``, -1: none):
     ``k`` candidates executed from the snapshot, true futures read from windows of the episodes they
     produced, predictions and values from f and V as DGAC computes them."""
@@ -349,8 +356,18 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
     noise = C.draw_noise(generator, 1, k, tuple(cand.shape[2:]), (f.Lz, f.D), (f.Lp, f.Hp))
     steps = transform.cfg.dynamics_steps
     v_of_f = C.score_candidates(f, value, win, cand, noise.eps_z, noise.eps_p, steps)[0].numpy()
-    _, p_hat = f.predict(win, cand, steps=steps, noise=(noise.eps_z, noise.eps_p))
+    z_hat, p_hat = f.predict(win, cand, steps=steps, noise=(noise.eps_z, noise.eps_p))
     v_of_real = value(reached).float().numpy()
+    states = None
+    if keep_states:
+        states = {"reached": {key: reached[key].clone() for key in VALUE_INPUTS if key in reached.keys()},
+                  "predicted": {keys.TOKENS: z_hat[0].float(), keys.TOKEN_MASK: win[keys.TOKEN_MASK].expand(k, -1),
+                                keys.POINTS: p_hat[0].float(),
+                                keys.POINT_VISIBLE: torch.ones(p_hat.shape[1:-1], dtype=torch.bool),
+                                keys.WRIST: C.predicted_wrist(win, z_hat.float(), cand)[0]}}
+        for key in (keys.INSTRUCTION_ID, keys.LANG):
+            if key in win.keys():
+                states["predicted"][key] = win[key].expand(k, *win[key].shape[1:])
 
     p_now = win[keys.POINTS][0, :, -1]
     groups = point_groups(win[keys.TOKENS][0], p_now.shape[0])
@@ -358,7 +375,7 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
             for g, rows in groups.items()}
     return StateRecord(seed=ep.seed, step=step, recoverable=recoverable, kinds=kinds,
                        success=np.array([o.success for o in outcomes]), subgoal=np.array([o.subgoal for o in outcomes]),
-                       v_of_f=v_of_f, v_of_real=v_of_real, replay_exact=bool(replay),
+                       v_of_f=v_of_f, v_of_real=v_of_real, replay_exact=bool(replay), states=states,
                        **{name: {g: fg[name] for g, fg in figs.items()}
                           for name in ("error_f", "error_cross", "disp_true", "disp_pred")})
 
@@ -646,7 +663,8 @@ def setup_from_bundle(bundle: str | Path, data: str | Path, task: str, seed: int
 
 # --- the probe -------------------------------------------------------------------------------------------
 def _probe_episodes(setup: ProbeSetup, transform: DGACTransform, episodes: range, quota: int, candidates: int,
-                    per_episode: int, seed: int, log: Callable[[str], None] | None) -> tuple[list[StateRecord], int]:
+                    per_episode: int, seed: int, log: Callable[[str], None] | None,
+                    keep_states: bool = False) -> tuple[list[StateRecord], int]:
     """Roll out episodes ``seed + e`` for ``e`` in ``episodes`` until ``quota`` states are probed. Every random
     number of episode ``e`` (its states, perturbations, continuation seed, DGAC's and f's noise) comes from
     generators seeded by ``(seed, e)``, so an episode's records do not depend on how episodes are split."""
@@ -669,7 +687,8 @@ def _probe_episodes(setup: ProbeSetup, transform: DGACTransform, episodes: range
         rel = transform(wins.clone())
         for i, t in enumerate(usable[: quota - len(records)]):
             records.append(probe_state(setup, transform, ep, t, wins[i : i + 1], int(rel[keys.RETRIEVED_INDEX][i]),
-                                       bool(rel[keys.RECOVERABLE][i]), candidates, rng, generator))
+                                       bool(rel[keys.RECOVERABLE][i]), candidates, rng, generator,
+                                       keep_states))
         if log:
             log(f"[probe] episode {ep.seed}: {'success' if ep.success else 'failure'}, {len(records)}/{quota} "
                 f"states, {time.perf_counter() - t_start:.0f} s")
@@ -680,18 +699,20 @@ _FORKED: tuple | None = None  # (setup, transform, args) handed to forked worker
 
 
 def _worker(w: int) -> tuple[list[StateRecord], int]:
-    setup, transform, workers, states, max_episodes, candidates, per_episode, seed, log = _FORKED
+    setup, transform, workers, states, max_episodes, candidates, per_episode, seed, log, keep = _FORKED
     torch.set_num_threads(1)
     quota = states // workers + (w < states % workers)
     return _probe_episodes(setup, transform, range(w, max_episodes, workers), quota, candidates, per_episode,
-                           seed, log)
+                           seed, log, keep)
 
 
 def run_probe(setup: ProbeSetup, states: int = 100, candidates: int = 8, per_episode: int = 5,
               seed: int = 5_000_000, workers: int = 1,
-              log: Callable[[str], None] | None = print) -> tuple[ProbeResult, list[StateRecord]]:
+              log: Callable[[str], None] | None = print,
+              keep_states: bool = False) -> tuple[ProbeResult, list[StateRecord]]:
     """Probe ``states`` states (``per_episode`` drawn per rollout, episodes on seeds ``seed``..) with
     ``candidates`` chunks each; returns the figures and the per-state records (sorted by episode, step).
+    ``keep_states``: the records keep V's inputs of the reached and the predicted states (``write_dump``).
     ``workers > 1`` splits the episodes over forked processes (one torch thread each; worker ``w`` takes
     episodes ``w, w + workers, ...`` and ``states / workers`` of the states)."""
     global _FORKED
@@ -702,11 +723,11 @@ def run_probe(setup: ProbeSetup, states: int = 100, candidates: int = 8, per_epi
     max_episodes = 4 * math.ceil(states / per_episode) + 10
     if workers <= 1:
         records, episodes = _probe_episodes(setup, transform, range(max_episodes), states, candidates, per_episode,
-                                            seed, log)
+                                            seed, log, keep_states)
     else:
         import multiprocessing
 
-        _FORKED = (setup, transform, workers, states, max_episodes, candidates, per_episode, seed, log)
+        _FORKED = (setup, transform, workers, states, max_episodes, candidates, per_episode, seed, log, keep_states)
         try:
             with multiprocessing.get_context("fork").Pool(workers) as pool:
                 parts = pool.map(_worker, range(workers))
@@ -762,6 +783,33 @@ def write_result(result: ProbeResult, path: str | Path) -> Path:
     return path
 
 
+def write_dump(records: list[StateRecord], path: str | Path, settings: dict) -> Path:
+    """The probe's per-state records with V's inputs (``keep_states``) as one ``torch.save`` file of plain
+    types and tensors (loadable with ``weights_only=True``): ``{"settings", "records": [{"seed", "step",
+    "kinds", "success" [K], "v_of_f" [K], "v_of_real" [K], "reached": {key: [K, ...]},
+    "predicted": {key: [K, ...]}}]}``. What ``tools/value_ranking.py`` scores other value models on."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [{"seed": r.seed, "step": r.step, "kinds": list(r.kinds), "success": torch.as_tensor(r.success),
+             "v_of_f": torch.as_tensor(r.v_of_f), "v_of_real": torch.as_tensor(r.v_of_real),
+             **(r.states or {})} for r in records]
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"settings": json.loads(json.dumps(settings, default=str)), "records": rows}, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_dump(path: str | Path) -> dict:
+    """``write_dump``'s file, checked: a clear error for a file without V's inputs."""
+    try:
+        data = torch.load(path, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file gets the same advice
+        raise ValueError(f"{path}: not a readable probe dump ({err}); write one with dgacrl probe ... dump=FILE.") from err
+    if not isinstance(data, dict) or not data.get("records") or "reached" not in data["records"][0]:
+        raise ValueError(f"{path}: no per-state records with V's inputs; write one with dgacrl probe ... dump=FILE.")
+    return data
+
+
 def run_probe_command(cfg) -> ProbeResult:
     """``dgacrl probe``: ``cfg`` a ``config.ProbeConfig`` (validated first)."""
     cfg.validate()
@@ -776,10 +824,13 @@ def run_probe_command(cfg) -> ProbeResult:
     if cfg.reference_frame is not None:  # override of the run's dgac.reference_frame
         setup.dgac = replace(setup.dgac, reference_frame=cfg.reference_frame)
     try:
-        result, _ = run_probe(setup, cfg.states, cfg.candidates, cfg.per_episode, cfg.seed, cfg.workers)
+        result, records = run_probe(setup, cfg.states, cfg.candidates, cfg.per_episode, cfg.seed, cfg.workers,
+                                    keep_states=cfg.dump is not None)
     finally:
         setup.env.close()
     path = write_result(result, cfg.out or default_out)
+    if cfg.dump is not None:
+        print(f"[probe] per-state records: {write_dump(records, cfg.dump, result.settings)}", flush=True)
     for line in result.lines():
         print(f"[probe] {line}")
     print(f"[probe] {result.seconds:.0f} s; {path}", flush=True)

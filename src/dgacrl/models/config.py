@@ -176,12 +176,22 @@ class ValueConfig(TransformerConfig):
     points_per_token: int = 4
     gamma: float = 0.99
     td_weight: float = 0.0
+    #: not in the paper: every state token also gets the measured hands' positions relative to its object
+    #: (token position / point-group centroid at t) and their closures (models/value.py; docs/deviations.md)
+    relative_effector: bool = False
+    #: not in the paper: V reads only the last ``point_frames`` frames of the point trajectories (None: all
+    #: H'); 1 = the points' current positions, no motion history (docs/deviations.md)
+    point_frames: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if isinstance(self.enc_layers, bool) or not isinstance(self.enc_layers, int) or self.enc_layers < 0:
             raise ValueError(f"enc_layers must be an integer >= 0, got {self.enc_layers=}")
         _check_patch(self)
+        if self.point_frames is not None and (isinstance(self.point_frames, bool) or not isinstance(self.point_frames, int)
+                                              or not 1 <= self.point_frames <= self.shapes.history):
+            raise ValueError(f"point_frames must be null or an integer in 1..history={self.shapes.history}, got "
+                             f"{self.point_frames=}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma=}; use the discount of value_target")
         if self.td_weight < 0:

@@ -6,6 +6,12 @@
 cross-attends to them through ``layers`` blocks (cross-attention + MLP); its output feature goes through a
 LayerNorm and a linear head to the scalar ``V_hat_t``.
 
+With ``relative_effector`` (not in the paper; docs/deviations.md) each state token also receives, MLP-embedded,
+the wrist state's hand positions minus that token's object position at t (object tokens: the token's
+position; point tokens: the group's centroid) and the closures (``dynamics.relative_action_features`` of the
+one-step "chunk" ``s_t``): whether the gripper is at, around or away from *this* object is then one feature
+instead of a difference the attention must learn from a few hundred robot episodes.
+
 Loss: ``L_V = ||V_hat_t - V_t||^2`` with ``V_t = gamma^(T-t) r_T`` (``value_target``), plus (when deployed,
 paper weight 10) the TD term ``L_TD = ||V_hat_t - (r_t + gamma (1 - done) V_hat_{t+1})||^2`` on ``next``
 with the bootstrap target computed without gradient (RISE / Sutton 1988).
@@ -19,8 +25,9 @@ from torch import Tensor, nn
 
 from dgacrl import keys
 from dgacrl.models.config import ValueConfig
+from dgacrl.models.dynamics import RELATIVE_FEATURES, relative_action_features
 from dgacrl.models.language import LanguageEmbedding
-from dgacrl.models.layers import LearnedPositions, Normalizer, TransformerBlock, init_linear
+from dgacrl.models.layers import MLP, LearnedPositions, Normalizer, TransformerBlock, init_linear
 from dgacrl.models.state import StateTokenizer
 
 STATE_KEYS = (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST)
@@ -33,9 +40,13 @@ class ValueModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         s, W = cfg.shapes, cfg.width
-        self.state = StateTokenizer(s.token_dim, s.n_points, s.history, cfg.points_per_token, W)
+        self.point_frames = s.history if cfg.point_frames is None else cfg.point_frames
+        self.state = StateTokenizer(s.token_dim, s.n_points, self.point_frames, cfg.points_per_token, W)
         self.wrist_normalizer = Normalizer(s.action_dim)
         self.wrist_in = nn.Linear(s.action_dim, W)
+        if cfg.relative_effector:
+            self.rel_normalizer = Normalizer(RELATIVE_FEATURES)
+            self.rel_embed = MLP(RELATIVE_FEATURES, W, W)
         self.language = LanguageEmbedding(W, s.vocab_size, s.lang_dim)
         n = s.max_tokens + s.n_points // cfg.points_per_token + 1 + int(self.language.enabled)
         self.pos = LearnedPositions(n, W)
@@ -50,12 +61,30 @@ class ValueModel(nn.Module):
         init_linear(self)
         nn.init.zeros_(self.head[1].weight)  # V = 0 at initialization
         nn.init.zeros_(self.head[1].bias)
+        if cfg.relative_effector:  # enabling it on a pretrained V starts from the same function
+            nn.init.zeros_(self.rel_embed.fc2.weight)
+            nn.init.zeros_(self.rel_embed.fc2.bias)
 
     @torch.no_grad()
     def fit_normalizers(self, td: TensorDictBase) -> None:
         """Fit the state and wrist input statistics on a batch (reads ``tokens``, ``points``, ``wrist_state``)."""
         self.state.fit(td[keys.TOKENS], td[keys.TOKEN_MASK], td[keys.POINTS])
         self.wrist_normalizer.fit(td[keys.WRIST])
+        self.fit_relative(td)
+
+    @torch.no_grad()
+    def fit_relative(self, td: TensorDictBase) -> None:
+        """Fit only the ``relative_effector`` features' statistics (e.g. after enabling it on a pretrained V)."""
+        if self.cfg.relative_effector:
+            self.rel_normalizer.fit(self.relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST]))
+
+    def relative_features(self, tokens: Tensor, points: Tensor, wrist: Tensor) -> Tensor:
+        """``z [B, Lz, D], P [B, Lp, H', 3], s [B, 20] -> [B, Lz + Np, 8]``: each hand's position relative to
+        every object token (its position) and point group (centroid at t), and its closure."""
+        g = self.cfg.points_per_token
+        p_t = points[:, :, -1, :]
+        anchors = torch.cat([tokens[..., :3], p_t.reshape(p_t.shape[0], -1, g, 3).mean(2)], dim=1)
+        return relative_action_features(wrist[:, None], anchors)
 
     def predict_from(
         self,
@@ -74,7 +103,11 @@ class ValueModel(nn.Module):
         """
         lead = wrist.shape[:-1]
         flat = lambda x, k: None if x is None else x.reshape(-1, *x.shape[x.ndim - k :])
+        points, point_visible = points[..., -self.point_frames :, :], point_visible[..., -self.point_frames :]
         x, mask = self.state(flat(tokens, 2), flat(token_mask, 1), flat(points, 3), flat(point_visible, 2))
+        if self.cfg.relative_effector:
+            rel = self.relative_features(flat(tokens, 2), flat(points, 3), flat(wrist, 1))
+            x = x + self.rel_embed(self.rel_normalizer.normalize(rel))
         parts = [x, self.wrist_in(self.wrist_normalizer.normalize(flat(wrist, 1)))[:, None]]
         if self.language.enabled:
             iid = None if instruction_id is None else instruction_id.reshape(-1)

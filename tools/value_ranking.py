@@ -1,0 +1,148 @@
+"""Does a value model rank the candidates of one state? Score value models on a probe dump, in seconds.
+
+The counterfactual probe (``dgacrl probe ... dump=FILE``) executes K chunks from each held-out state and
+lets the policy continue; its dump keeps, per candidate, V's inputs for the state the chunk really reached
+and for f's prediction of it, and whether the episode then succeeded. This tool re-trains the value model
+of a run's iteration in several ways and scores each on that dump without simulating again:
+
+- ``pair V(real)``: within-state pairs whose outcomes differ, the share in which the higher V of the really
+  reached state is the successful candidate (the probe's ``pair_accuracy.v_of_real``);
+- ``pair V(f)``: the same with V of f's prediction (``v_of_f``; f as in the dump);
+- ``AUC``: V(real) against success over all candidates of all states (across-state discrimination).
+
+The value models are fine-tuned from the V the iteration started from (``--init``) on the run's episodes of
+iterations <= k (the data the loop's V had), optionally with the robot adaptation episodes of the cache
+(``--adaptation DIR``), for each budget of ``--steps``; ``--td`` is the TD weight (paper 10), ``--set``
+overrides ``ValueConfig`` fields (a changed architecture starts from the pretrained weights where shapes
+agree). Row ``dump`` is the V the probe itself used.
+
+    python tools/value_ranking.py RUN --iteration 1 --dump PD.pt --steps 100,1000,3000 [--td 10] \
+        [--adaptation CACHE/adapt_*/episodes] [--set gamma=0.99] [--init bc|fv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from scipy.stats import rankdata
+from torch import nn
+
+from dgacrl import keys
+from dgacrl.data.episode import list_episodes, load_episode
+from dgacrl.data.windows import EpisodeWindows
+from dgacrl.eval.probe import load_dump, load_iteration, pair_accuracy
+from dgacrl.train.bundle import load_bundle
+from dgacrl.train.module import LossWeights
+
+
+def auc(score: np.ndarray, label: np.ndarray) -> float:
+    """ROC-AUC of ``score`` for ``label`` (Mann-Whitney), NaN with one class only."""
+    pos, neg = label.sum(), (~label).sum()
+    if pos == 0 or neg == 0:
+        return float("nan")
+    r = rankdata(score)
+    return float((r[label].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+@torch.no_grad()
+def score(value: nn.Module, records: list[dict], which: str) -> np.ndarray:
+    """V of every record's ``which`` ("reached" / "predicted") states -> ``[S, K]``."""
+    value.eval()
+    out = []
+    for r in records:
+        s = r[which]
+        out.append(value.predict_from(s[keys.TOKENS], s[keys.TOKEN_MASK], s[keys.POINTS], s[keys.POINT_VISIBLE],
+                                      s[keys.WRIST], instruction_id=s.get(keys.INSTRUCTION_ID),
+                                      lang=s.get(keys.LANG)).float().numpy())
+    return np.stack(out)
+
+
+def figures(v_real: np.ndarray, v_f: np.ndarray, success: np.ndarray) -> dict:
+    real, by_f = pair_accuracy(v_real, success), pair_accuracy(v_f, success)
+    return {"pairs": real.pairs, "pair_v_real": real.accuracy, "pair_v_f": by_f.accuracy,
+            "auc_v_real": auc(v_real.ravel(), success.ravel())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run")
+    ap.add_argument("--iteration", type=int, default=1)
+    ap.add_argument("--dump", required=True, help="dgacrl probe ... dump=FILE of the same run and iteration")
+    ap.add_argument("--steps", default="100,1000", help="fine-tuning budgets, comma-separated")
+    ap.add_argument("--td", type=float, default=10.0, help="TD weight of the fine-tuning (paper 10)")
+    ap.add_argument("--init", choices=("bc", "fv"), default="bc",
+                    help="start from the V the iteration started from (bc: the previous stage's bundle) or "
+                         "from the iteration's fine-tuned V (fv)")
+    ap.add_argument("--adaptation", default=None, help="also train on these robot episodes (a directory)")
+    ap.add_argument("--set", action="append", default=[], help="ValueConfig overrides, key=value,...")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+
+    dump = load_dump(args.dump)
+    records = dump["records"]
+    success = np.stack([r["success"].numpy() for r in records]).astype(bool)
+    rows = [("dump (the probe's V)", figures(np.stack([r["v_of_real"].numpy() for r in records]),
+                                              np.stack([r["v_of_f"].numpy() for r in records]), success))]
+
+    from dgacrl.improve.loop import _trainer_cfg
+    from dgacrl.train.fit import fit
+
+    run = Path(args.run)
+    cfg, models, info, _, succ, fail = load_iteration(run, args.iteration)
+    start = run / ("bc" if args.iteration == 1 else f"iter{args.iteration - 1}") / "models.pt"
+    init_models = load_bundle(start)[0] if args.init == "bc" else models
+    episodes = succ + fail
+    if args.adaptation:
+        episodes += [load_episode(p) for p in list_episodes(args.adaptation)]
+    window, vocab = replace(info["window"], indicator=1), info["vocab"]
+    train = EpisodeWindows(episodes, window, vocab)
+    n_s = sum(bool(m["success"]) for _, m in episodes)
+    print(f"training data: {len(episodes)} episodes ({n_s} successful), {len(train)} windows; init {start if args.init == 'bc' else 'fv'}")
+    rows.append((f"init ({args.init}), no fine-tuning", figures(score(init_models["value"], records, "reached"),
+                                                                 score(init_models["value"], records, "predicted"),
+                                                                 success)))
+    overrides = {}
+    for group in args.set:
+        for kv in group.split(","):
+            k, v = kv.split("=", 1)
+            overrides[k] = yaml.safe_load(v)  # true / 1 / 0.5 / null as YAML reads them
+    tcfg = _trainer_cfg(cfg)
+    for steps in (int(s) for s in args.steps.split(",")):
+        t0 = time.perf_counter()
+        value = copy.deepcopy(init_models["value"])
+        if overrides:
+            fresh = type(value)(replace(value.cfg, **overrides))
+            state = {k: v for k, v in value.state_dict().items()
+                     if k in fresh.state_dict() and fresh.state_dict()[k].shape == v.shape}
+            fresh.load_state_dict(state, strict=False)
+            value = fresh
+            idx = torch.randperm(len(train), generator=torch.Generator().manual_seed(args.seed))[:2048]
+            value.fit_relative(train.__getitems__(idx))
+        trio = nn.ModuleDict({"policy": models["policy"], "dynamics": models["dynamics"], "value": value})
+        with tempfile.TemporaryDirectory() as tmp:
+            fit(trio, train, LossWeights(policy=0.0, dynamics=0.0, value=1.0, td=args.td), steps, tmp, tcfg,
+                seed=args.seed, resume=False)
+        fig = figures(score(value, records, "reached"), score(value, records, "predicted"), success)
+        rows.append((f"{steps} steps, td {args.td:g}" + (f", {overrides}" if overrides else ""), fig))
+        print(f"  {rows[-1][0]}: pair V(real) {100 * fig['pair_v_real']:.1f}%, V(f) {100 * fig['pair_v_f']:.1f}%, "
+              f"AUC {fig['auc_v_real']:.3f}; {time.perf_counter() - t0:.0f} s", flush=True)
+
+    print(f"\n{len(records)} states, {rows[0][1]['pairs']} pairs (dump {args.dump})")
+    print(f"| value model | pair V(real) | pair V(f) | AUC V(real) |\n|---|---|---|---|")
+    for name, fig in rows:
+        print(f"| {name} | {100 * fig['pair_v_real']:.1f}% | {100 * fig['pair_v_f']:.1f}% | {fig['auc_v_real']:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
