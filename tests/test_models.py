@@ -568,3 +568,50 @@ def test_value_relative_effector_reads_the_hand_relative_to_each_object() -> Non
                                        (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST)),
                                      instruction_id=td[keys.INSTRUCTION_ID][:, None].expand(8, 2))
     assert torch.allclose(both, torch.stack([v, v_moved], 1), atol=1e-5)
+
+
+def test_value_point_frames_reads_only_the_last_frames() -> None:
+    """``value.point_frames=1``: V of a state does not change when the points' earlier frames do."""
+    models, td = tiny_models(value={"point_frames": 1})
+    moved = td.clone()
+    moved[keys.POINTS][:, :, :-1] += 0.1
+    assert torch.allclose(models.value(td), models.value(moved))
+    moved[keys.POINTS][:, :, -1] += 0.1
+    assert (models.value(td) - models.value(moved)).abs().max() > 0
+    with pytest.raises(ValueError, match="point_frames"):
+        tiny_models(value={"point_frames": TINY.history + 1})
+
+
+def test_value_prediction_loss_trains_v_on_f_predictions_only() -> None:
+    """``value.prediction_weight``: a second value term on f's one-step prediction of the window's end state,
+    with the target carried to t' = t + (valid chunk steps - 1); gradients reach V, never f."""
+    from dgacrl.train.module import JointModule, LossWeights
+
+    models, td = tiny_models(value={"prediction_weight": 2.0})
+    joint = JointModule(models.policy, models.dynamics, models.value, LossWeights(policy=0, dynamics=0, value=1))
+    terms = joint.compute_losses(td)
+    assert float(terms["loss_value_prediction"]) > 0
+    assert torch.allclose(terms["loss"], terms["loss_value"] + terms["loss_value_prediction"])
+    terms["loss"].backward()
+    assert all(p.grad is None for p in models.dynamics.parameters())
+    assert any(p.grad is not None and p.grad.abs().max() > 0 for p in models.value.parameters())
+    # a perfect V of the prediction has zero loss: target = value_target * gamma^-(steps ahead)
+    td = td.clone()
+    td[keys.ACTION_MASK][:] = True
+    td[keys.ACTION_MASK][0, 3:] = False  # window 0 ends 2 steps ahead
+    g = models.value.cfg.gamma
+    ahead = torch.full((8,), float(TINY.chunk - 1))
+    ahead[0] = 2.0
+    torch.manual_seed(0)
+    with torch.no_grad():
+        loss_fn = models.value.prediction_loss
+        torch.manual_seed(1)
+        chunk = td[keys.ACTION_CHUNK][:, None]
+        z, p = models.dynamics.predict(td, chunk, steps=1)
+        from dgacrl.dgac.candidates import predicted_wrist
+        v = models.value.score_predictions(td, z.float(), p.float(), wrist=predicted_wrist(td, z.float(), chunk))[:, 0]
+        td[keys.VALUE_TARGET] = v * g ** ahead
+        torch.manual_seed(1)
+        assert float(loss_fn(td, models.dynamics)) < 1e-8
+    with pytest.raises(ValueError, match="prediction_weight"):
+        tiny_models(value={"prediction_weight": -1.0})

@@ -14,7 +14,12 @@ The value models are fine-tuned from the V the iteration started from (``--init`
 iterations <= k (the data the loop's V had), optionally with the robot adaptation episodes of the cache
 (``--adaptation DIR``), for each budget of ``--steps``; ``--td`` is the TD weight (paper 10), ``--set``
 overrides ``ValueConfig`` fields (a changed architecture starts from the pretrained weights where shapes
-agree). Row ``dump`` is the V the probe itself used.
+agree). Row ``dump`` is the V the probe itself used. ``--feature-baseline`` adds a plain MLP (64 hidden units, 800
+full-batch AdamW steps, success of the episode as a logistic target) on hand-relative features of the current
+frame (each hand's position minus every token position and point-group centroid, the closures), trained on the
+same episodes: what V's inputs allow with that inductive bias, the analogue of f's per-object baseline. It is
+also scored with f's predicted objects and the real wrist, and the reverse (which part of f's prediction
+costs the ranking).
 
     python tools/value_ranking.py RUN --iteration 1 --dump PD.pt --steps 100,1000,3000 [--td 10] \
         [--adaptation CACHE/adapt_*/episodes] [--set gamma=0.99] [--init bc|fv]
@@ -72,6 +77,44 @@ def figures(v_real: np.ndarray, v_f: np.ndarray, success: np.ndarray) -> dict:
             "auc_v_real": auc(v_real.ravel(), success.ravel())}
 
 
+def hand_relative_features(tokens, points, wrist, g: int = 4):
+    """``z [..., Lz, D], P [..., Lp, H', 3], s [..., 20] -> [..., F]``: both hands' positions minus every token
+    position and point-group centroid (current frame), and the closures."""
+    p_t = points[..., -1, :]
+    groups = p_t.reshape(*p_t.shape[:-2], -1, g, 3).mean(-2)
+    anchors = torch.cat([tokens[..., :3], groups], dim=-2)  # [..., L, 3]
+    hands = torch.stack([wrist[..., 0:3], wrist[..., 10:13]], dim=-2)  # [..., 2, 3]
+    rel = hands[..., None, :, :] - anchors[..., :, None, :]  # [..., L, 2, 3]
+    return torch.cat([rel.flatten(-3), wrist[..., [9, 19]]], dim=-1)
+
+
+def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.ndarray, seed: int) -> list:
+    """The ``--feature-baseline`` rows (module docstring)."""
+    td = train.__getitems__(torch.arange(len(train)))
+    x = hand_relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST])
+    y = train.ep_success[td[keys.EPISODE]].float()
+    mu, sd = x.mean(0), x.std(0) + 1e-3
+    torch.manual_seed(seed)
+    mlp = nn.Sequential(nn.Linear(x.shape[1], 64), nn.GELU(), nn.Linear(64, 1))
+    opt = torch.optim.AdamW(mlp.parameters(), 3e-3, weight_decay=1e-2)
+    for _ in range(800):
+        loss = nn.functional.binary_cross_entropy_with_logits(mlp((x - mu) / sd).squeeze(-1), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    def scored(objects: str, wrist: str) -> np.ndarray:
+        with torch.no_grad():
+            return np.stack([mlp((hand_relative_features(r[objects][keys.TOKENS], r[objects][keys.POINTS],
+                                                         r[wrist][keys.WRIST]) - mu) / sd).squeeze(-1).numpy()
+                             for r in records])
+
+    real, pred = scored("reached", "reached"), scored("predicted", "predicted")
+    return [("feature MLP (hand-relative, current frame)", figures(real, pred, success)),
+            ("  same, f's objects + real wrist / real objects + f's wrist",
+             {**figures(scored("predicted", "reached"), scored("reached", "predicted"), success)})]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run")
@@ -85,6 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--adaptation", default=None, help="also train on these robot episodes (a directory)")
     ap.add_argument("--set", action="append", default=[], help="ValueConfig overrides, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--feature-baseline", action="store_true", help="also the hand-relative feature MLP")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -116,8 +160,10 @@ def main(argv=None) -> int:
         for kv in group.split(","):
             k, v = kv.split("=", 1)
             overrides[k] = yaml.safe_load(v)  # true / 1 / 0.5 / null as YAML reads them
+    if args.feature_baseline:
+        rows += feature_baseline(train, records, success, args.seed)
     tcfg = _trainer_cfg(cfg)
-    for steps in (int(s) for s in args.steps.split(",")):
+    for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()
         value = copy.deepcopy(init_models["value"])
         if overrides:

@@ -306,8 +306,9 @@ class StateRecord:
     #                                   the error of copying o_t's points (copy-last)
     disp_pred: dict[str, np.ndarray]  # group -> [K] predicted displacement
     #: V's inputs for the states the chunks really reached (``reached``, t+H-1) and for f's predictions of
-    #: them (``predicted``: tokens, mask, points, visible, wrist of ``score_candidates``), ``[K]`` each, plain
-    #: tensors; kept only with ``run_probe(keep_states=True)`` (``dgacrl probe dump=FILE``)
+    #: them (``predicted``: tokens, mask, points, visible, wrist of ``score_candidates``), ``[K]`` each, and
+    #: the chunks (``chunks [K, H, 20]``), plain tensors; kept only with ``run_probe(keep_states=True)``
+    #: (``dgacrl probe dump=FILE``)
     states: dict[str, dict[str, Tensor]] | None = None
 
 
@@ -360,7 +361,8 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
     v_of_real = value(reached).float().numpy()
     states = None
     if keep_states:
-        states = {"reached": {key: reached[key].clone() for key in VALUE_INPUTS if key in reached.keys()},
+        states = {"chunks": cand[0].float().clone(),
+                  "reached": {key: reached[key].clone() for key in VALUE_INPUTS if key in reached.keys()},
                   "predicted": {keys.TOKENS: z_hat[0].float(), keys.TOKEN_MASK: win[keys.TOKEN_MASK].expand(k, -1),
                                 keys.POINTS: p_hat[0].float(),
                                 keys.POINT_VISIBLE: torch.ones(p_hat.shape[1:-1], dtype=torch.bool),
@@ -786,7 +788,7 @@ def write_result(result: ProbeResult, path: str | Path) -> Path:
 def write_dump(records: list[StateRecord], path: str | Path, settings: dict) -> Path:
     """The probe's per-state records with V's inputs (``keep_states``) as one ``torch.save`` file of plain
     types and tensors (loadable with ``weights_only=True``): ``{"settings", "records": [{"seed", "step",
-    "kinds", "success" [K], "v_of_f" [K], "v_of_real" [K], "reached": {key: [K, ...]},
+    "kinds", "success" [K], "v_of_f" [K], "v_of_real" [K], "chunks" [K, H, 20], "reached": {key: [K, ...]},
     "predicted": {key: [K, ...]}}]}``. What ``tools/value_ranking.py`` scores other value models on."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -182,6 +182,10 @@ class ValueConfig(TransformerConfig):
     #: not in the paper: V reads only the last ``point_frames`` frames of the point trajectories (None: all
     #: H'); 1 = the points' current positions, no motion history (docs/deviations.md)
     point_frames: int | None = None
+    #: not in the paper: weight of a second value loss on f's one-step predictions of the window's end state
+    #: ``V(f(o_t, a_{t:t+H-1})) -> gamma^(T-t') r_T`` (t' = min(t+H-1, T)), so V is also trained on what DGAC
+    #: asks it to score; 0: off (the paper's). Needs the dynamics model in the same training step.
+    prediction_weight: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -194,6 +198,8 @@ class ValueConfig(TransformerConfig):
                              f"{self.point_frames=}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma=}; use the discount of value_target")
+        if self.prediction_weight < 0:
+            raise ValueError(f"prediction_weight must be >= 0 (0: off), got {self.prediction_weight=}")
         if self.td_weight < 0:
             raise ValueError(f"td_weight must be >= 0 (paper: 10 when deployed, 0 in pretraining), "
                              f"got {self.td_weight=}")

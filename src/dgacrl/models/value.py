@@ -178,6 +178,23 @@ class ValueModel(nn.Module):
         out["loss_value"] = loss_mse + out["loss_td"]
         return out
 
+    def prediction_loss(self, td: TensorDictBase, dynamics: nn.Module) -> Tensor:
+        """``||V(f(o_t, a_{t:t+H-1})) - gamma^(T-t') r_T||^2`` (``prediction_weight``): f's one-step prediction
+        (DGAC's default ``dynamics_steps=1``) of the window's end state t' = min(t+H-1, T), without gradient
+        into f, scored as DGAC scores it (``dgac.candidates.predicted_wrist``); its target is the window's
+        ``value_target`` carried to t' (``value_target * gamma^-(t'-t)``, t' - t from ``action_mask``)."""
+        from dgacrl.dgac.candidates import predicted_wrist  # dgac imports the models
+
+        chunk = td[keys.ACTION_CHUNK][:, None]
+        with torch.no_grad():
+            z_hat, p_hat = dynamics.predict(td, chunk, steps=1)
+            z_hat, p_hat = z_hat.float(), p_hat.float()
+            wrist = predicted_wrist(td, z_hat, chunk)
+        v = self.score_predictions(td, z_hat, p_hat, wrist=wrist)[:, 0]
+        ahead = (td[keys.ACTION_MASK].sum(-1) - 1).clamp(min=0).to(v.dtype)
+        target = td[keys.VALUE_TARGET].to(v.dtype) * self.cfg.gamma ** (-ahead)
+        return (v - target).square().mean()
+
     @torch.no_grad()
     def td_target(self, td: TensorDictBase, gamma: float) -> Tensor:
         """``r_t + gamma (1 - done) V_psi(o_{t+1})`` ``[B]`` (no gradient through the bootstrap)."""

@@ -81,6 +81,10 @@ class JointModule(L.LightningModule):
             out = self.value.loss(batch, td_weight=w.td)
             terms.update(out)
             total = total + w.value * out["loss_value"]
+            pw = float(getattr(getattr(self.value, "cfg", None), "prediction_weight", 0.0))
+            if pw > 0:  # V also trained on f's predictions (ValueConfig.prediction_weight)
+                terms["loss_value_prediction"] = pw * self.value.prediction_loss(batch, self.dynamics)
+                total = total + w.value * terms["loss_value_prediction"]
         terms["loss"] = total
         return terms
 
