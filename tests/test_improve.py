@@ -83,6 +83,13 @@ def test_bad_improve_config(tmp_path):
         main(["improve", "dgac.delta_s=3", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
     with pytest.raises(SystemExit, match="eval_seed=10 overlaps"):
         main(["improve", "eval_seed=10", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    # refused before any stage runs (before, only after iteration 1's rollouts / after BC)
+    for arg, msg in (("dgac.n_candidates=0", "dgac.n_candidates must be"), ("dgac.top_k=0", "dgac.top_k must be"),
+                     ("dgac.batch_size=0", "dgac.batch_size must be"), ("execute=99", "execute must be null"),
+                     ("execute=0", "execute must be null")):
+        with pytest.raises(SystemExit, match=msg):
+            main(["improve", arg, f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    assert not (tmp_path / "stages.json").exists()
 
 
 def test_notebook_opens_a_run(pretrained, tmp_path):

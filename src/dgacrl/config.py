@@ -342,6 +342,13 @@ class DGACSchema:
 
         check_scorer(self.scorer)
         check_reference_frame(self.reference_frame)
+        for name in ("n_candidates", "top_k", "batch_size", "policy_steps", "dynamics_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"dgac.{name} must be an integer >= 1, got dgac.{name}={v!r} (checked before any "
+                                 "stage runs; docs/dgac.md lists the settings).")
+        if self.sigma_s <= 0:
+            raise ValueError(f"dgac.sigma_s must be > 0 (metres), got {self.sigma_s}.")
         if self.rollout_states is not None and (isinstance(self.rollout_states, bool) or self.rollout_states < 1):
             raise ValueError(f"dgac.rollout_states must be >= 1 or null (all states), got {self.rollout_states}.")
 
@@ -453,6 +460,15 @@ class ImproveConfig:
                              f"{EVAL_SEED_BASE}.")
         if self.guidance < 0:
             raise ValueError(f"guidance must be >= 0, got {self.guidance}.")
+        if self.execute is not None:
+            from dgacrl.train.factory import models_config
+
+            chunk = models_config(self.model).shapes.chunk if self.model is not None else None
+            if isinstance(self.execute, bool) or not isinstance(self.execute, int) or self.execute < 1 or \
+                    (chunk is not None and self.execute > chunk):
+                raise ValueError(f"execute must be null (H // 2) or an integer in 1..H"
+                                 f"{f' = {chunk}' if chunk else ''} (actions played per sampled chunk), got "
+                                 f"execute={self.execute!r}.")
         if self.policy_init not in ("pretrained", "previous"):
             raise ValueError(f"policy_init must be 'pretrained' or 'previous', got {self.policy_init!r}.")
         if isinstance(self.value_folds, bool) or not isinstance(self.value_folds, int) or self.value_folds < 1:
