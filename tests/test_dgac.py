@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -389,3 +391,26 @@ def test_reference_frame_removes_the_layout_offset(models, data):
     absolute = chunks(shifted, "absolute")
     torch.testing.assert_close(chunks(fail, "absolute")[0], same[0], atol=1e-4, rtol=1e-4)  # Δ = 0: no change
     assert (absolute[0] - same[0]).abs().max() > 1e-2  # the absolute reference pulls toward the other layout
+
+
+def test_predicted_wrist_pose_from_the_command_keeps_f_closure():
+    """``wrist_pose="command"``: the hands' poses of a_{t+H-2}, the closures decoded from f's effector token."""
+    from dgacrl.dgac.candidates import predicted_wrist
+    from dgacrl.geometry import CLOSURE, HAND_DIM
+    from dgacrl.world_state import effector_tokens
+
+    wrist = np.zeros(20, np.float32)
+    wrist[3], wrist[7], wrist[CLOSURE] = 1.0, 1.0, 0.4  # identity rotation (6D), closure 0.4
+    wrist[HAND_DIM:] = wrist[:HAND_DIM]
+    objects = np.zeros((2, 45), np.float32)
+    z = torch.as_tensor(np.concatenate([objects, effector_tokens(wrist, 1)]))[None, None]  # [1, 1, 3, 45]
+    td = TensorDict({keys.TOKENS: z[:, 0]}, batch_size=[1])
+    chunks = torch.zeros(1, 1, 4, 20)
+    chunks[..., 0] = torch.arange(4.0)  # x of hand 0 per chunk step
+    chunks[..., CLOSURE] = 1.0
+    eff = predicted_wrist(td, z, chunks)
+    cmd = predicted_wrist(td, z, chunks, "command")
+    assert float(eff[0, 0, CLOSURE]) == pytest.approx(0.4) and float(eff[0, 0, 0]) == 0.0
+    assert float(cmd[0, 0, 0]) == 2.0 and float(cmd[0, 0, CLOSURE]) == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="wrist_pose"):
+        predicted_wrist(td, z, chunks, "teleport")

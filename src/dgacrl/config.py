@@ -328,6 +328,9 @@ class DGACSchema:
     #: the frame of the reference context h~_t: "failed" (translated so its hand 0 sits on the failed state's;
     #: consistent with the hand-relative similarity) | "absolute" (as recorded); DGACConfig.reference_frame
     reference_frame: str = "failed"
+    #: the pose of V's wrist in a predicted state (dgac/candidates.predicted_wrist): "effector" (f's predicted
+    #: effector token) | "command" (the chunk's a_{t+H-2}, with f's closure); DGACConfig.wrist_pose
+    wrist_pose: str = "effector"
     #: what scores DGAC's candidates (improve/sim_scorer.py): "learned" V(f(o, a)) (the method), or the
     #: simulation-only analyses "simulator" (V of the really reached state) and "rollout" (the return after
     #: the policy continues); not in DGACConfig, the transform takes the scorer as an object
@@ -340,8 +343,11 @@ class DGACSchema:
         from dgacrl.dgac.frame import check_reference_frame
         from dgacrl.improve.sim_scorer import check_scorer
 
+        from dgacrl.dgac.candidates import check_wrist_pose
+
         check_scorer(self.scorer)
         check_reference_frame(self.reference_frame)
+        check_wrist_pose(self.wrist_pose)
         for name in ("n_candidates", "top_k", "batch_size", "policy_steps", "dynamics_steps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:

@@ -20,6 +20,7 @@ from tensordict import TensorDictBase
 from torch import Tensor, nn
 
 from dgacrl import keys
+from dgacrl.geometry import CLOSURE, HAND_DIM
 from dgacrl.models import flow
 from dgacrl.world_state import effector_hands, wrist_from_effector
 
@@ -103,28 +104,49 @@ def score_candidates(
     eps_z: Tensor | None = None,
     eps_p: Tensor | None = None,
     steps: int | None = None,
+    wrist_pose: str = "effector",
 ) -> Tensor:
     """Alg. 1 lines 4-5: predicted future value of each candidate, ``td [B]``, ``chunks [B, N, H, 20] -> [B, N]``.
 
     ``f`` predicts ``(z^, P^)`` of every candidate (the history encoded once per state); ``V`` scores them with
     the wrist state of the predicted effector tokens (``predicted_wrist``). ``eps_z [B, N, Lz, D]`` and
-    ``eps_p [B, N, Lp, H', 3]`` fix the dynamics noise (both or neither).
+    ``eps_p [B, N, Lp, H', 3]`` fix the dynamics noise (both or neither); ``wrist_pose``: see ``predicted_wrist``.
     """
     noise = None if eps_z is None else (eps_z, eps_p)
     z_hat, p_hat = dynamics.predict(td, chunks, steps=steps, noise=noise)
     z_hat = z_hat.float()
-    wrist = predicted_wrist(td, z_hat, chunks)
+    wrist = predicted_wrist(td, z_hat, chunks, wrist_pose)
     return value.score_predictions(td, z_hat, p_hat.float(), wrist=wrist).float()
 
 
-def predicted_wrist(td: TensorDictBase, z_hat: Tensor, chunks: Tensor) -> Tensor:
+#: where the pose of the predicted wrist comes from (``predicted_wrist``; ``DGACConfig.wrist_pose``)
+WRIST_POSES = ("effector", "command")
+
+
+def check_wrist_pose(name: str) -> str:
+    if name not in WRIST_POSES:
+        raise ValueError(f"Unknown wrist_pose={name!r}; choose one of {list(WRIST_POSES)} (docs/dgac.md).")
+    return name
+
+
+def predicted_wrist(td: TensorDictBase, z_hat: Tensor, chunks: Tensor, pose: str = "effector") -> Tensor:
     """``s^_{t+H-1} [B, N, 20]`` of the predicted states ``z_hat [B, N, Lz, D]``: their effector tokens (the last
     slots, found by category in the current state ``td``) decoded by ``world_state.wrist_from_effector``.
+    ``pose="command"`` keeps only the decoded closures and takes the hands' poses from the chunk's command
+    ``a_{t+H-2}``, the last one the controller has had a full control step to reach by t+H-1 (measured on
+    Box/Franka: 0.7 cm from the real wrist, against 1.9-2.6 cm for f's effector; the measured closure, which
+    depends on what the fingers close on, stays f's; docs/results.md).
 
     Token layouts without ``world_state`` effector tokens (``D != TOKEN_DIM``, e.g. DINO features) cannot be
     decoded; they fall back to each candidate's last command ``chunks[:, :, -1]``, which is where the wrist
     is sent but not its measured closure (a hand closed on an object measures less than the command)."""
+    check_wrist_pose(pose)
     hands = effector_hands(td[keys.TOKENS])
     if hands == 0:
         return chunks[:, :, -1]
-    return wrist_from_effector(z_hat, hands)
+    wrist = wrist_from_effector(z_hat, hands)
+    if pose == "command":
+        closure = wrist[..., [CLOSURE, HAND_DIM + CLOSURE]]
+        wrist = chunks[:, :, max(chunks.shape[2] - 2, 0)].to(wrist.dtype).clone()
+        wrist[..., [CLOSURE, HAND_DIM + CLOSURE]] = closure
+    return wrist

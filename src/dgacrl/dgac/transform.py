@@ -66,7 +66,8 @@ class DGACConfig:
     bfloat16 autocast; ``seed`` seeds the transform's generator. ``reference_frame``: ``"failed"`` encodes
     ``h~_t`` from the reference translated into the failed state's frame (its hand-0 wrist on the failed
     state's, ``frame.translate_window``), per failed state; ``"absolute"`` from the reference as recorded,
-    once at ``set_reference`` (docs/dgac.md, "Reference frame").
+    once at ``set_reference`` (docs/dgac.md, "Reference frame"). ``wrist_pose``: where V's wrist of a predicted
+    state comes from (``candidates.predicted_wrist``: f's effector tokens, or the command's pose with f's closure).
     """
 
     n_candidates: int = 16
@@ -85,6 +86,7 @@ class DGACConfig:
     bf16: bool = False
     seed: int = 0
     reference_frame: str = "failed"
+    wrist_pose: str = "effector"
 
     def __post_init__(self) -> None:
         _int("n_candidates", self.n_candidates, 1, "it is N, the candidates per failed state (paper 16)")
@@ -105,6 +107,7 @@ class DGACConfig:
                              f"{self.w_low=} and {self.w_high=}.")
         check_selection(self.selection)
         F.check_reference_frame(self.reference_frame)
+        C.check_wrist_pose(self.wrist_pose)
         R.make_similarity(self.similarity, sigma_s=self.sigma_s)  # unknown name / bad sigma_s raise here
         if isinstance(self.indicator, bool) or self.indicator not in range(NUM_INDICATORS):
             raise ValueError(f"DGACConfig.indicator must be 0, 1 or 2 (null), got {self.indicator!r}; the paper "
@@ -321,7 +324,7 @@ class DGACTransform(Transform):
                     chunks = C.sample_candidates(p, h_t, h_tilde, noise.w_n, noise.eps_a, cfg.policy_steps)
                 if self.scorer is None:
                     values = C.score_candidates(f, self.value, td, chunks, noise.eps_z, noise.eps_p,
-                                                cfg.dynamics_steps)
+                                                cfg.dynamics_steps, cfg.wrist_pose)
             if self.scorer is not None:  # outside autocast: the scorer runs its models its own way
                 values = self.scorer(td, chunks.float()).to(device=dev, dtype=torch.float32)
         return chunks.float(), values, noise.u

@@ -356,7 +356,8 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
     cand = torch.as_tensor(chunks)[None]  # [1, K, H, 20]
     noise = C.draw_noise(generator, 1, k, tuple(cand.shape[2:]), (f.Lz, f.D), (f.Lp, f.Hp))
     steps = transform.cfg.dynamics_steps
-    v_of_f = C.score_candidates(f, value, win, cand, noise.eps_z, noise.eps_p, steps)[0].numpy()
+    pose = transform.cfg.wrist_pose
+    v_of_f = C.score_candidates(f, value, win, cand, noise.eps_z, noise.eps_p, steps, pose)[0].numpy()
     z_hat, p_hat = f.predict(win, cand, steps=steps, noise=(noise.eps_z, noise.eps_p))
     v_of_real = value(reached).float().numpy()
     states = None
@@ -366,7 +367,7 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
                   "predicted": {keys.TOKENS: z_hat[0].float(), keys.TOKEN_MASK: win[keys.TOKEN_MASK].expand(k, -1),
                                 keys.POINTS: p_hat[0].float(),
                                 keys.POINT_VISIBLE: torch.ones(p_hat.shape[1:-1], dtype=torch.bool),
-                                keys.WRIST: C.predicted_wrist(win, z_hat.float(), cand)[0]}}
+                                keys.WRIST: C.predicted_wrist(win, z_hat.float(), cand, pose)[0]}}
         for key in (keys.INSTRUCTION_ID, keys.LANG):
             if key in win.keys():
                 states["predicted"][key] = win[key].expand(k, *win[key].shape[1:])
