@@ -123,7 +123,7 @@ class ManipulationEnv(gym.Env):
 
         before = [int(self.data.warning[w].number) for w in _UNSTABLE]
         self.embodiment.command(self.model, self.data, pos, rot, closure)
-        mujoco.mj_step(self.model, self.data, self.n_substeps)
+        self.embodiment.advance(self.model, self.data, self.n_substeps)
         self._t += 1
         after = [int(self.data.warning[w].number) for w in _UNSTABLE]
         invalid = after != before or not (np.all(np.isfinite(self.data.qpos))

@@ -35,7 +35,8 @@ class Workspace:
 
 class Embodiment(ABC):
     """A robot or hand in the scene. Lifecycle: ``build`` (into the scene spec) → ``bind`` (compiled
-    model) → per episode ``reset`` → per control step ``command`` then physics substeps."""
+    model) → per episode ``reset`` → per control step ``command`` then ``advance`` (the physics
+    substeps)."""
 
     name: str = ""
     workspace: Workspace
@@ -59,6 +60,12 @@ class Embodiment(ABC):
                 closure: float) -> None:
         """Set ``data.ctrl`` / mocap so the grasp frame tracks ``pos [3]``, ``rot [3, 3]`` and the
         fingers reach ``closure`` in [0, 1] (0 open, 1 closed)."""
+
+    def advance(self, model: mujoco.MjModel, data: mujoco.MjData, n_substeps: int) -> None:
+        """Run the physics of one control step (``n_substeps`` steps) after ``command``. Default: plain
+        ``mj_step`` — a robot's joint servos track their setpoints continuously by themselves; an
+        embodiment whose setpoint is a kinematic target (the hand's mocap) moves it within the step."""
+        mujoco.mj_step(model, data, n_substeps)
 
     @abstractmethod
     def closure(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:

@@ -5,7 +5,10 @@ feels contacts) with a broad thumb and a slim two-segment index finger that slid
 coupled by an equality constraint and driven by one position actuator. Its geometry is deliberately
 unlike a parallel-jaw gripper: a wide flat palm, fingers of different length and thickness.
 
-The wrist command is tracked exactly by the mocap body (no IK); closure c in [0, 1] drives the fingers.
+The wrist command is tracked by the mocap body (no IK); closure c in [0, 1] drives the fingers. Within a
+control step the mocap target moves from the previous command to the new one at constant speed (a
+first-order hold over the physics substeps, ``Hand.advance``), as a real hand moves between two video
+frames; a target that jumped once per control step would hit objects with an impulse.
 """
 
 from __future__ import annotations
@@ -82,11 +85,14 @@ class Hand(Embodiment):
         self._geom_ids = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in bodies])
         self._home_pos = HOME_POS.copy()
         self._home_rot = top_down_rotation()
+        #: the mocap target before the last ``command`` (where ``advance`` starts the step's motion)
+        self._previous_target = (HOME_POS.copy(), _quat(self._home_rot))
 
     def reset(self, model, data, rng) -> None:
         quat = _quat(self._home_rot)
         data.mocap_pos[self._mocap_id] = self._home_pos
         data.mocap_quat[self._mocap_id] = quat
+        self._previous_target = (self._home_pos.copy(), quat.copy())
         data.qpos[self._root_qadr:self._root_qadr + 3] = self._home_pos
         data.qpos[self._root_qadr + 3:self._root_qadr + 7] = quat
         data.qvel[self._root_dadr:self._root_dadr + 6] = 0.0
@@ -94,9 +100,31 @@ class Hand(Embodiment):
         data.ctrl[self._finger_act] = 0.0
 
     def command(self, model, data, pos, rot, closure) -> None:
-        data.mocap_pos[self._mocap_id] = pos
-        data.mocap_quat[self._mocap_id] = _quat(rot)
+        """Set the mocap target to the commanded grasp pose (``advance`` moves it there within the step;
+        a plain ``mj_step`` after ``command`` jumps to it) and the finger servo to ``closure``."""
+        i = self._mocap_id
+        self._previous_target = (data.mocap_pos[i].copy(), data.mocap_quat[i].copy())
+        data.mocap_pos[i] = pos
+        data.mocap_quat[i] = _quat(rot)
         data.ctrl[self._finger_act] = FINGER_TRAVEL * float(np.clip(closure, 0.0, 1.0))
+
+    def advance(self, model, data, n_substeps: int) -> None:
+        """Physics of one control step with the mocap target interpolated from the previous command to
+        this one: after physics step k of n it stands at k / n of the way (linear in position, slerp in
+        orientation), so the palm is pulled along at constant speed instead of by a jump."""
+        i = self._mocap_id
+        pos1, quat1 = data.mocap_pos[i].copy(), data.mocap_quat[i].copy()
+        pos0, quat0 = self._previous_target
+        if np.array_equal(pos0, pos1) and np.array_equal(quat0, quat1):
+            mujoco.mj_step(model, data, n_substeps)
+            return
+        alpha = np.arange(1, n_substeps + 1) / n_substeps
+        positions = pos0 + alpha[:, None] * (pos1 - pos0)
+        quats = _slerp(quat0, quat1, alpha)
+        for k in range(n_substeps):
+            data.mocap_pos[i] = positions[k]
+            data.mocap_quat[i] = quats[k]
+            mujoco.mj_step(model, data)
 
     def closure(self, model, data) -> float:
         return float(np.clip(np.mean(data.qpos[self._finger_qadr]) / FINGER_TRAVEL, 0.0, 1.0))
@@ -110,3 +138,15 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot, dtype=float).reshape(-1))
     return quat
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``[len(t), 4]`` along the shorter arc from ``q0 [4]`` (t = 0) to ``q1 [4]`` (t = 1)."""
+    if np.dot(q0, q1) < 0.0:
+        q1 = -q1
+    theta = float(np.arccos(np.clip(np.dot(q0, q1), -1.0, 1.0)))
+    if theta < 1e-6:
+        q = q0 + t[:, None] * (q1 - q0)
+    else:
+        q = (np.sin((1.0 - t) * theta)[:, None] * q0 + np.sin(t * theta)[:, None] * q1) / np.sin(theta)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
