@@ -95,10 +95,11 @@ def test_button_releases_the_lid_which_then_stays_open(env):
     assert task.button_depth(d) < 0.001  # the button springs back
 
 
-def _state(env, vegetable_in_cooker: bool, lid: float):
-    """Write the simulator state: lid released and at ``lid`` rad; the vegetable in the cooker or sink."""
+def _state(env, vegetable_in_cooker: bool, lid: float, button: bool = True):
+    """Write the simulator state: lid at ``lid`` rad, released by the button (``button``) or not; the
+    vegetable in the cooker or sink."""
     task, m, d = env.task, env.model, env.data
-    task.lid_released = True
+    task.lid_released = task.button_opened = button
     d.qpos[task._lid_qadr] = lid
     mujoco.mj_forward(m, d)
     hz = task.props[6].half_extent[2]
@@ -117,6 +118,59 @@ def test_success_needs_the_vegetable_in_the_fully_closed_cooker(env):
     assert env.task.evaluate(env.model, env.data, env.embodiment) == TaskStatus(False, 0)
     status = _state(env, True, 0.0)
     assert status.success and status.subgoal == 6
+
+
+def test_success_needs_the_button_press(env):
+    """The vegetable in the shut cooker without the button ever pressed (the lid pried open against its
+    latch, or the vegetable put in some other way) is no success: subgoal (a) is still open."""
+    env.reset(seed=1)
+    assert _state(env, True, 0.0, button=False) == TaskStatus(False, 0)
+    assert not env.task.button_opened
+
+
+def _press(env):
+    task, m, d = env.task, env.model, env.data
+    d.qpos[task._button_qadr] = -0.007  # past press_depth
+    task.after_step(m, d, env.embodiment)
+
+
+def test_lid_shut_again_relatches_and_the_button_reopens_it(env):
+    env.reset(seed=2)
+    task, m, d, cfg = env.task, env.model, env.data, env.task.cfg
+    _press(env)
+    for _ in range(25):
+        env.step(pose_action(HOVER))
+    assert task._lid_mode == "free" and task.lid_angle(d) > cfg.open_angle
+    d.qpos[task._lid_qadr] = 0.0  # pushed shut (before the vegetable is in)
+    d.qvel[task._lid_dadr] = 0.0
+    env.step(pose_action(HOVER))
+    assert not task.lid_released and task.button_opened and task._lid_mode == "latched"
+    assert m.jnt_stiffness[task._lid_jid] == pytest.approx(2.0)
+    assert task.evaluate(m, d, env.embodiment) == TaskStatus(False, 0)  # press the button again
+    for _ in range(5):
+        env.step(pose_action(HOVER))
+    assert task.lid_angle(d) < cfg.closed_angle  # the latch holds it
+    _press(env)
+    for _ in range(25):
+        env.step(pose_action(HOVER))
+    assert task.lid_released and task.lid_angle(d) > cfg.open_angle
+
+
+def test_snapshot_restores_the_lid_spring(env):
+    """The spring lives in the shared model: ``restore`` re-applies it from the task's state, so a
+    snapshot taken while latched stays latched after a rollout that released the lid."""
+    env.reset(seed=4)
+    task, m, d = env.task, env.model, env.data
+    snap = env.snapshot()
+    _press(env)
+    for _ in range(3):
+        env.step(pose_action(HOVER))
+    assert m.jnt_stiffness[task._lid_jid] == pytest.approx(task.cfg.lid_spring)
+    env.restore(snap)
+    assert env.task._lid_mode == "latched" and m.jnt_stiffness[env.task._lid_jid] == pytest.approx(2.0)
+    for _ in range(10):
+        env.step(pose_action(HOVER))
+    assert env.task.lid_angle(env.data) < 0.01 and not env.task.lid_released
 
 
 def test_expert_solves_on_the_hand_with_subgoals_in_order(env):

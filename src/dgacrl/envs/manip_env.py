@@ -166,6 +166,7 @@ class ManipulationEnv(gym.Env):
                              f"{self.data.qpos.shape[0]}): restore it into the env it was taken from.")
         for name, value in copy.deepcopy(snapshot, {id(self.model): self.model}).items():
             setattr(self, name, value)
+        self.task.sync_model(self.model)
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -51,6 +51,10 @@ class Task(ABC):
         """Advance task state that is not physics (e.g. stain patches cleared by contact, a latched
         failure); called once per control step, after the physics substeps and before ``evaluate``."""
 
+    def sync_model(self, model: mujoco.MjModel) -> None:
+        """Re-apply the model fields this task changes during an episode from its Python state (e.g.
+        Kitchen's lid spring); ``ManipulationEnv.restore`` calls it, since snapshots share the model."""
+
     @abstractmethod
     def evaluate(self, model: mujoco.MjModel, data: mujoco.MjData, embodiment: Embodiment) -> TaskStatus:
         """Subgoal index and success criterion from the simulator state."""

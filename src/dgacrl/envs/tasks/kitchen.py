@@ -5,12 +5,14 @@ on the right with a pan on its left or right burner; a sink stands in front of t
 selected vegetable (a sphere "tomato", a capsule "carrot" or a box "tofu") lies in the pan or in the sink.
 Subgoals: (a) press the button to open the rice cooker lid; (b) reach toward the vegetable; (c) grasp it;
 (d) transport it to the cooker; (e) place it into the cooker; (f) close the lid.
-Success: the vegetable is inside the cooker and the lid is fully closed.
+Success: the button has opened the cooker in this episode (subgoal a), the vegetable is inside the
+cooker and the lid is fully closed.
 
 The cooker's lid hangs on a hinge along its back edge. Pressing the button on the cooker's front ledge
 (a spring-loaded slide) past ``press_depth`` releases the lid: ``after_step`` then drives the lid open
 with a joint spring until it stands up at ``hold_angle``, and switches the spring off; hinge friction
-keeps the lid open until the gripper pushes it back over (it then falls shut under gravity).
+keeps the lid open until the gripper pushes it back over (it then falls shut under gravity). A lid that
+falls fully shut latches again, like a real cooker's catch: the button opens it again.
 """
 
 from __future__ import annotations
@@ -184,7 +186,9 @@ class KitchenTask(Task):
             Prop(SINK, "sink", (c.sink_inner_half + c.wall, c.sink_inner_half + c.wall, c.sink_depth / 2)),
             Prop(VEGETABLE, "vegetable", (0.02, 0.02, 0.02)),  # half-extent set per episode (shape)
         ]
-        self.lid_released = False
+        self.lid_released = False  # the latch is open (the button released it; cleared when it re-latches)
+        self.button_opened = False  # the button has released the lid at least once this episode
+        self._lid_mode = "latched"  # the hinge spring: "latched", "opening" or "free" (``_set_lid_spring``)
 
     # --- scene -----------------------------------------------------------------------------------
     def build(self, spec: mujoco.MjSpec) -> None:
@@ -284,8 +288,9 @@ class KitchenTask(Task):
                                f"overlap); move cooker_xy / stove_xy / sink_xy apart in {c}.")
         for name, xy in centres.items():
             model.body_pos[self._ids[name], :2] = xy
-        self._set_lid_spring(model, closed=True)
+        self._set_lid_spring(model, "latched")
         self.lid_released = False
+        self.button_opened = False
         data.qpos[self._lid_qadr] = 0.0
         data.qvel[self._lid_dadr] = 0.0
         data.qpos[self._button_qadr] = 0.0
@@ -333,25 +338,36 @@ class KitchenTask(Task):
         self.props[6].half_extent = tuple(float(h) for h in half)
         return float(half[2])
 
-    def _set_lid_spring(self, model, closed: bool = False, opening: bool = False) -> None:
-        """Closed (latched): a stiff spring holds the lid down. Opening: a spring drives it up. Neither:
-        no spring (hinge friction holds the lid where it is)."""
+    def _set_lid_spring(self, model, mode: str) -> None:
+        """``"latched"``: a stiff spring holds the lid down. ``"opening"``: a spring drives it up.
+        ``"free"``: no spring (hinge friction holds the lid where it is). The mode is task state (kept in
+        snapshots); the spring lives in the model, hence ``sync_model``."""
         c = self.cfg
-        if closed:
+        if mode == "latched":
             model.jnt_stiffness[self._lid_jid], model.qpos_spring[self._lid_qadr] = 2.0, -0.05
-        elif opening:
+        elif mode == "opening":
             model.jnt_stiffness[self._lid_jid], model.qpos_spring[self._lid_qadr] = c.lid_spring, c.lid_range
-        else:
+        elif mode == "free":
             model.jnt_stiffness[self._lid_jid] = 0.0
+        else:
+            raise ValueError(f"Unknown lid spring mode {mode!r}; choose 'latched', 'opening' or 'free'.")
+        self._lid_mode = mode
+
+    def sync_model(self, model) -> None:
+        self._set_lid_spring(model, self._lid_mode)
 
     def after_step(self, model, data, embodiment: Embodiment) -> None:
-        """The button releases the latch: the lid springs up to ``hold_angle``, then stays by friction."""
+        """The button releases the latch: the lid springs up to ``hold_angle``, then stays by friction;
+        once pushed fully shut again it re-latches."""
         c = self.cfg
         if not self.lid_released and -data.qpos[self._button_qadr] >= c.press_depth:
-            self.lid_released = True
-            self._set_lid_spring(model, opening=True)
-        elif self.lid_released and model.jnt_stiffness[self._lid_jid] > 0 and self.lid_angle(data) >= c.hold_angle:
-            self._set_lid_spring(model)
+            self.lid_released = self.button_opened = True
+            self._set_lid_spring(model, "opening")
+        elif self._lid_mode == "opening" and self.lid_angle(data) >= c.hold_angle:
+            self._set_lid_spring(model, "free")
+        elif self._lid_mode == "free" and self.lid_angle(data) < c.closed_angle:
+            self.lid_released = False
+            self._set_lid_spring(model, "latched")
 
     # --- state queries ---------------------------------------------------------------------------
     def lid_angle(self, data) -> float:
@@ -387,7 +403,7 @@ class KitchenTask(Task):
         c = self.cfg
         vid = self._ids[VEGETABLE]
         inside, closed = self.in_cooker(data), self.lid_angle(data) < c.closed_angle
-        if inside and closed:
+        if inside and closed and self.button_opened:
             return TaskStatus(True, len(self.subgoals))
         if not self.lid_released:
             return TaskStatus(False, 0)

@@ -190,7 +190,7 @@ class CloseLidTask(KitchenTask):
     def reset(self, model, data, rng) -> None:
         super().reset(model, data, rng)
         self.lid_released = True  # the latch is open: no spring, hinge friction holds the lid up
-        self._set_lid_spring(model)
+        self._set_lid_spring(model, "free")
         data.qpos[self._lid_qadr] = self.cfg.start_angle
 
     def evaluate(self, model, data, embodiment: Embodiment) -> TaskStatus:
