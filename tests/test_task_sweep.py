@@ -208,3 +208,43 @@ def test_an_object_leaving_the_dustpan_after_all_were_in_latches_a_failure(env):
     status = _hand_away(env)
     assert t.objects_inside(env.data).all() and t.brush_placed(env.model, env.data, env.embodiment)
     assert not status.success and status.subgoal == 2
+
+
+def _move_held_brush(env, obs, offset, steps=8):
+    """Carry the held brush by ``offset`` [3] (world, m) in ``steps`` equal moves, the grasp kept closed."""
+    wrist = np.asarray(obs[keys.WRIST], dtype=np.float64)
+    start = wrist[:3].copy()
+    for k in range(1, steps + 1):
+        action = wrist.copy()
+        action[:3] = start + np.asarray(offset) * k / steps
+        action[9] = 1.0
+        obs, *_ = env.step(action.astype(np.float32))
+    return obs
+
+
+@pytest.mark.parametrize("lifted", [False, True])
+def test_sweeping_on_inside_the_dustpan_latches_a_failure(env, lifted):
+    """After every object is in, pushing the low brush on through the pan (6 cm along the sweep axis) is
+    the paper's "continue sweeping" failure; carrying it lifted above the lip the same way is not."""
+    expert = make_expert(env, noise=0.0, seed=0)
+    obs, _ = env.reset(seed=6)
+    expert.reset()
+    obs, _ = _run_until(env, expert, obs, lambda info: info[keys.SUBGOAL] == 2)
+    t = env.task
+    assert t.failure is None and t.brush_held(env.model, env.data, env.embodiment)
+    assert t.sweep_on < t.cfg.sweep_on_travel
+    e_v = from_pan([0.0, 1.0], np.zeros(2), t.layout["pan_yaw"])  # the sweep direction (world xy)
+    if lifted:
+        obs = _move_held_brush(env, obs, [0.0, 0.0, 0.06], steps=4)
+        assert t.brush_uvz(env.data)[2] > t.cfg.pan_lip
+    obs = _move_held_brush(env, obs, [*(0.06 * e_v), 0.0])
+    assert t.brush_held(env.model, env.data, env.embodiment)
+    if lifted:
+        assert t.failure is None
+    else:
+        assert t.failure == "the brush kept sweeping after all objects were in the dustpan"
+        assert t.sweep_on > t.cfg.sweep_on_travel
+        _objects_into_pan(env)  # everything in and the brush put down afterwards: still no success
+        _brush_on_table(env)
+        status = _hand_away(env)
+        assert not status.success and status.subgoal == 2

@@ -67,8 +67,10 @@ class SweepExpert(WaypointExpert):
                       tol=0.008, timeout=15, max_step=0.012, group=group),
                 Phase(f"stroke{k}", self._planned(k, lambda o, k=k: self._stroke_point(k, "end", sweep), stop=True),
                       tol=0.01, timeout=60, max_step=speed, group=group),
-                Phase(f"settle{k}", self._planned(k, self._brush), tol=1.0, hold=3,
-                      timeout=4, group=group),
+                # hold the brush where the stroke left it (noise-free: a persistent offset added to a
+                # target that follows the measured brush would creep it on into the dustpan)
+                Phase(f"settle{k}", self._planned(k, lambda o, k=k: self._brush_memo(o, f"settle{k}")), tol=1.0,
+                      hold=3, timeout=4, noisy=False),
             ]
         phases += [
             Phase("lift_off", lambda o: (self._hold(o, self._brush_at(o, "lift_off", carry)), None, 1.0),
@@ -105,6 +107,12 @@ class SweepExpert(WaypointExpert):
     def _hold(self, obs: dict, brush_target: np.ndarray) -> np.ndarray:
         """Wrist target [3] that puts the held brush's origin at ``brush_target`` [3]."""
         return brush_target + self._wrist(obs) - self._brush(obs)
+
+    def _brush_memo(self, obs: dict, key: str) -> np.ndarray:
+        """The brush's position [3] when ``key`` was first asked for."""
+        if key not in self.memo:
+            self.memo[key] = self._brush(obs)
+        return self.memo[key].copy()
 
     def _brush_at(self, obs: dict, key: str, z: float) -> np.ndarray:
         """The brush's xy when ``key`` was first asked for, at height ``z``."""

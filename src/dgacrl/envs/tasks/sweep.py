@@ -7,8 +7,9 @@ Subgoals: (a) reach toward the brush and grasp it; (b) keep swiping until all ob
 dustpan; (c) place the brush down after all objects have been swept in.
 Success: every object rests inside the dustpan AND the brush has been put down on the table afterwards.
 Ordering is enforced by a latched failure (``after_step``): putting the brush down while an object is
-still outside, or an object leaving the dustpan again after all were in (sweeping on), makes success
-impossible for the rest of the episode.
+still outside, an object leaving the dustpan again after all were in, or sweeping on after all were in
+(the held brush's head, low enough to push an object, advancing more than ``sweep_on_travel`` along the
+sweep direction) makes success impossible for the rest of the episode.
 
 Frames: the dustpan frame has its origin at the centre of the pan's floor on the table (z = 0) and its
 +y axis pointing *into* the pan (from the open entry towards the back wall); the sweep direction is that
@@ -80,12 +81,17 @@ class SweepConfig:
     #: xy region ((x_lo, x_hi), (y_lo, y_hi)) holding every prop (the Franka's low-reach workspace)
     reach: tuple[tuple[float, float], tuple[float, float]] = ((0.30, 0.65), (-0.40, 0.40))
     rest_speed: float = 0.05  # m/s, "rests"
+    #: m the held, low brush head may still advance along the sweep direction after every object is in
+    #: (the tail of a stroke: the expert measured <= 1.5 cm at noise 0, <= 3.2 cm at noise 0.5); more is
+    #: "sweeping on" (the paper's failure: a further stroke or a push through the pan goes >= 5 cm)
+    sweep_on_travel: float = 0.04
     max_steps: int = 220
 
     def __post_init__(self) -> None:
         positive = ("head_half", "handle_half", "grasp_height", "brush_mass", "pan_inner_half", "pan_wall",
                     "pan_lip", "pan_floor", "ramp_length", "side_wall_setback", "object_half", "object_mass",
-                    "object_friction", "brush_v", "object_clearance", "object_gap", "rest_speed", "max_steps")
+                    "object_friction", "brush_v", "object_clearance", "object_gap", "rest_speed", "sweep_on_travel",
+                    "max_steps")
         for name in positive:
             value = getattr(self, name)
             if any(x <= 0 for x in np.atleast_1d(value)):
@@ -302,14 +308,21 @@ class SweepTask(Task):
         self._all_in = False  # every object was inside the dustpan at some step
         #: why success became impossible (latched in ``after_step``), None while it is still possible
         self.failure: str | None = None
+        #: after all objects are in: the smallest sweep-axis coordinate v (m) of the held, low brush in its
+        #: current low stretch (None while it is lifted or let go), and the largest advance beyond it so far
+        self._low_v_min: float | None = None
+        self.sweep_on = 0.0
 
     # --- state queries -------------------------------------------------------------------------
-    def objects_uvz(self, data) -> np.ndarray:
-        """Dustpan-frame (u, v, z) ``[n_active, 3]`` of this episode's objects."""
-        p = data.xpos[self._obj_ids[:self.n_active]]
+    def pan_uvz(self, data, p: np.ndarray) -> np.ndarray:
+        """World points ``[n, 3]`` → dustpan-frame (u, v, z) ``[n, 3]``."""
         pan = data.xpos[self._pan_id]
         yaw = float(np.arctan2(data.xmat[self._pan_id][3], data.xmat[self._pan_id][0]))
         return np.column_stack([to_pan(p[:, :2], pan, yaw), p[:, 2]])
+
+    def objects_uvz(self, data) -> np.ndarray:
+        """Dustpan-frame (u, v, z) ``[n_active, 3]`` of this episode's objects."""
+        return self.pan_uvz(data, data.xpos[self._obj_ids[:self.n_active]])
 
     def objects_inside(self, data, loose: bool = False) -> np.ndarray:
         """Per active object, whether it is inside the dustpan (``object_inside``) ``[n_active]``."""
@@ -329,6 +342,10 @@ class SweepTask(Task):
         handle = data.xpos[self._brush_id] + data.xmat[self._brush_id].reshape(3, 3) @ self._grasp_local
         return bool(embodiment.closure(model, data) > 0.15 and np.linalg.norm(grasp_pos - handle) < 0.04
                     and in_contact(model, data, self._brush_id, embodiment.contact_geom_ids))
+
+    def brush_uvz(self, data) -> np.ndarray:
+        """Dustpan-frame (u, v, z) [3] of the brush origin (under the head's centre)."""
+        return self.pan_uvz(data, data.xpos[self._brush_id][None])[0]
 
     def brush_on_table(self, model, data) -> bool:
         return in_contact(model, data, self._brush_id, self._table_geom)
@@ -354,6 +371,21 @@ class SweepTask(Task):
                 self.failure = "the objects got into the dustpan before the brush was picked up"
         elif self._picked and not self._all_in and self.brush_placed(model, data, embodiment):
             self.failure = "the brush was put down before all objects were in the dustpan"
+        if self._all_in and self.failure is None:
+            self._track_sweep_on(model, data, embodiment)
+            if self.sweep_on > self.cfg.sweep_on_travel:
+                self.failure = "the brush kept sweeping after all objects were in the dustpan"
+
+    def _track_sweep_on(self, model, data, embodiment: Embodiment) -> None:
+        """"Sweeping on": while the brush is held with its head low enough to push an object (bottom
+        below the dustpan's lip), its advance along the sweep direction (+v) beyond the smallest v of
+        this low stretch; lifting the brush or letting it go ends the stretch."""
+        _, v, z = self.brush_uvz(data)
+        if z < self.cfg.pan_lip and self.brush_held(model, data, embodiment):
+            self._low_v_min = v if self._low_v_min is None else min(self._low_v_min, v)
+            self.sweep_on = max(self.sweep_on, v - self._low_v_min)
+        else:
+            self._low_v_min = None
 
     def evaluate(self, model, data, embodiment: Embodiment) -> TaskStatus:
         if not self._picked:
