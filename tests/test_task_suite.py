@@ -127,3 +127,28 @@ def test_task_configs_refuse_values_that_would_silently_misbehave():
         MicrowaveConfig(rest_speed=0.0)
     with pytest.raises(ValueError, match="place_clearance >= 0"):
         TableConfig(place_clearance=-0.01)
+
+
+def test_episode_budgets_are_set_in_one_place():
+    """Every registered task takes its time limit from ``EPISODE_STEPS``; ``max_steps`` in a config
+    overrides it for one env and the env truncates there; every config refuses a budget below 1."""
+    from dgacrl.envs.tasks.base import EPISODE_STEPS, TaskConfig
+
+    assert set(EPISODE_STEPS) == set(TASKS)
+    for task, (factory, _) in TASKS.items():
+        built = factory()
+        assert isinstance(built.cfg, TaskConfig) and built.cfg.max_steps is None
+        assert built.max_steps == EPISODE_STEPS[task]
+        with pytest.raises(ValueError, match="max_steps must be >= 1"):
+            factory(max_steps=0)
+    env = make_env("press_button", "stretch", task_kwargs={"max_steps": 2})
+    env.reset(seed=0)
+    assert env.task.max_steps == 2
+    home, _ = env.embodiment.home_pose
+    assert not env.step(pose_action(home))[3]
+    assert env.step(pose_action(home))[3]  # truncated at the override
+    env.close()
+    task = TASKS["box"][0]()
+    task.name = "unbudgeted"
+    with pytest.raises(KeyError, match="add it to EPISODE_STEPS"):
+        task.max_steps

@@ -16,6 +16,35 @@ from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
 
 
+#: Episode budgets, the one place they are set: control steps (0.1 s each) before the time limit cuts an
+#: episode of each task (``ManipulationEnv`` applies it; ``max_steps`` in a task's config overrides it
+#: for one env). The paper gives no episode durations; each budget is 2–3 times its scripted expert's
+#: mean length at noise 0 (docs/tasks.md "Episode budgets"), so a slow but correct policy is not cut off
+#: while a stuck one still ends.
+EPISODE_STEPS: dict[str, int] = {
+    # Franka tasks and the Box scene's atomic interactions
+    "box": 120, "push": 80, "lift": 80, "move": 120, "push_box": 80, "sweep": 220,
+    # Stretch tasks
+    "socks": 260, "kitchen": 260, "microwave": 260, "table": 220, "basketball": 150,
+    # atomic interactions of the Stretch scenes
+    "open_drawer": 100, "close_drawer": 100, "pick_sock": 80, "press_button": 60, "close_lid": 100,
+    "open_door": 150,
+}
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """What every task's config shares. ``max_steps``: this env's episode budget in control steps;
+    None (default) = the task's entry of ``EPISODE_STEPS``."""
+
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=} (None: the task's budget in "
+                             "EPISODE_STEPS).")
+
+
 @dataclass(frozen=True)
 class TaskStatus:
     """Task progress read from simulator state: ``subgoal`` is the index of the current subgoal
@@ -31,8 +60,19 @@ class Task(ABC):
     name: str = ""
     instruction: str = ""
     subgoals: tuple[str, ...] = ()
-    max_steps: int = 100
     props: list[Prop]
+    cfg: TaskConfig
+
+    @property
+    def max_steps(self) -> int:
+        """The episode budget (control steps): ``cfg.max_steps`` if set, else ``EPISODE_STEPS[name]``."""
+        override = getattr(self.cfg, "max_steps", None)
+        if override is not None:
+            return int(override)
+        if self.name not in EPISODE_STEPS:
+            raise KeyError(f"Task {self.name!r} has no episode budget: add it to EPISODE_STEPS "
+                           "(dgacrl/envs/tasks/base.py) or pass max_steps in its config.")
+        return EPISODE_STEPS[self.name]
 
     @abstractmethod
     def build(self, spec: mujoco.MjSpec) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 PREFIX = "basketball/"
 BALL = PREFIX + "ball"
@@ -32,7 +32,7 @@ BOX = PREFIX + "box"
 
 
 @dataclass(frozen=True)
-class BasketballConfig:
+class BasketballConfig(TaskConfig):
     """Sizes (m, kg), fixed poses and the ball's randomization range of the Basketball task.
 
     Defaults keep every prop and every expert waypoint inside the Stretch's guaranteed reach
@@ -60,9 +60,9 @@ class BasketballConfig:
     ball_y_range: float = 0.07
     rest_speed: float = 0.05  # m/s, "rests"
     reach_distance: float = 0.06  # m between grasp point and ball centre for "reached"
-    max_steps: int = 150
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("ball_radius", "ball_mass", "hoop_radius", "hoop_tube", "box_inner_half", "box_wall",
                      "box_height", "back_thickness", "back_height", "rest_speed", "reach_distance"):
             if getattr(self, name) <= 0:
@@ -87,8 +87,6 @@ class BasketballConfig:
         if self.ball_x_range > usable_x or self.ball_y_range > self.seat_half[1] - self.ball_radius:
             raise ValueError(f"The ball's start range ({self.ball_x_range}, {self.ball_y_range}) leaves the "
                              f"seat; keep it within ({usable_x:.3f}, {self.seat_half[1] - self.ball_radius:.3f}).")
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}.")
 
     @property
     def seat_top(self) -> float:
@@ -107,7 +105,6 @@ class BasketballTask(Task):
 
     def __init__(self, cfg: BasketballConfig = BasketballConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         r = c.ball_radius
         outer = c.box_inner_half + c.box_wall

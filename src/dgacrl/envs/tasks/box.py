@@ -14,14 +14,14 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 OBJECT = "box_task/object"
 CONTAINER = "box_task/box"
 
 
 @dataclass(frozen=True)
-class BoxConfig:
+class BoxConfig(TaskConfig):
     """Sizes (m) and the randomization ranges of the Box task."""
 
     object_half: float = 0.024
@@ -35,7 +35,6 @@ class BoxConfig:
     object_yaw: float = np.pi / 4  # object yaw ~ U(-a, a)
     box_yaw: float = 0.35
     rest_speed: float = 0.05  # m/s, "rests"
-    max_steps: int = 120
 
 
 class BoxTask(Task):
@@ -45,7 +44,6 @@ class BoxTask(Task):
 
     def __init__(self, cfg: BoxConfig = BoxConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         outer = c.box_inner_half + c.box_wall
         self.props = [

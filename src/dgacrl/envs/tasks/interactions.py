@@ -80,9 +80,9 @@ class PushConfig(BoxConfig):
     #: xy region ((x_lo, x_hi), (y_lo, y_hi)) holding the hand's whole push path and the cube's end: a
     #: Panda pushing low near its base or at full reach loses its wrist orientation
     reach: tuple[tuple[float, float], tuple[float, float]] = ((0.34, 0.70), (-0.32, 0.32))
-    max_steps: int = 80
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         _check_choice("direction", self.direction, DIRECTIONS)
 
 
@@ -131,7 +131,6 @@ class LiftConfig(BoxConfig):
 
     height: float = 0.08  # m of the cube's bottom above the table
     hold_time: float = 0.5  # s held at that height (5 control steps at 10 Hz)
-    max_steps: int = 80
 
 
 class LiftTask(InteractionTask):
@@ -173,9 +172,9 @@ class MoveConfig(BoxConfig):
     tolerance: float = 0.05  # m from the region centre for success
     min_travel: float = 0.12  # m between the cube's start and the region centre
     clearance: float = 0.03  # m of free table between the box and the region
-    max_steps: int = 120
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         _check_choice("region", self.region, REGIONS)
 
 
@@ -223,9 +222,9 @@ class PushBoxConfig(BoxConfig):
     min_displacement: float = 0.06
     clearance: float = 0.04  # m of free space between the box's path and the cube
     reach: tuple[tuple[float, float], tuple[float, float]] = ((0.34, 0.70), (-0.32, 0.32))  # see PushConfig
-    max_steps: int = 80
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         _check_choice("direction", self.direction, DIRECTIONS)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 PREFIX = "kitchen/"
 COOKER = PREFIX + "cooker"
@@ -50,7 +50,7 @@ SPOTS = ("pan", "sink")
 
 
 @dataclass(frozen=True)
-class KitchenConfig:
+class KitchenConfig(TaskConfig):
     """Sizes (m, kg, rad, N/m) and randomization ranges of the Kitchen task. Positions are xy of body
     centres on the table before ``jitter``."""
 
@@ -87,11 +87,9 @@ class KitchenConfig:
     vegetables: tuple[str, ...] = ("tomato", "carrot", "tofu")
     vegetable_jitter: float = 0.01  # the vegetable's xy in its pan or sink ~ U(±jitter)
     jitter: float = 0.01  # cooker, stove and sink positions ~ U(±jitter)
-    max_steps: int = 260
 
     def __post_init__(self) -> None:
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}.")
+        super().__post_init__()
         unknown = [v for v in self.vegetables if v not in VEGETABLES]
         if not self.vegetables or unknown:
             raise ValueError(f"vegetables={self.vegetables!r} must be a non-empty subset of "
@@ -173,7 +171,6 @@ class KitchenTask(Task):
 
     def __init__(self, cfg: KitchenConfig = KitchenConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         ch = c.cooker_half
         self.props = [

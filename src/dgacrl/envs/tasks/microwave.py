@@ -21,7 +21,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 PREFIX = "microwave/"
 SHELL = PREFIX + "shell"
@@ -40,7 +40,7 @@ BLUE = (0.15, 0.3, 0.85, 1.0)
 
 
 @dataclass(frozen=True)
-class MicrowaveConfig:
+class MicrowaveConfig(TaskConfig):
     """Sizes (m, kg, rad) and randomization ranges of the Microwave task."""
 
     width: float = 0.24  # outer size of the shell along y
@@ -69,11 +69,11 @@ class MicrowaveConfig:
     plate_y: tuple[float, float] = (0.07, 0.2)
     upright_cos: float = 0.96  # the drink's axis within ~16° of vertical
     rest_speed: float = 0.05  # m/s
-    max_steps: int = 260
 
     def __post_init__(self) -> None:
-        if self.max_steps < 1 or self.rest_speed <= 0:
-            raise ValueError(f"Need max_steps >= 1 and rest_speed > 0; got {self.max_steps=}, {self.rest_speed=}.")
+        super().__post_init__()
+        if self.rest_speed <= 0:
+            raise ValueError(f"Need rest_speed > 0; got {self.rest_speed=}.")
         unknown = [s for s in self.drink_shapes if s not in DRINK_SHAPES]
         if not self.drink_shapes or unknown:
             raise ValueError(f"drink_shapes={self.drink_shapes!r} must be a non-empty subset of "
@@ -125,7 +125,6 @@ class MicrowaveTask(Task):
 
     def __init__(self, cfg: MicrowaveConfig = MicrowaveConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         self.props = [
             Prop(SHELL, "microwave", (c.depth / 2, c.width / 2, c.height / 2)),

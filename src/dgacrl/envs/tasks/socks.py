@@ -22,7 +22,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 PREFIX = "socks/"
 CABINET = PREFIX + "cabinet"
@@ -37,7 +37,7 @@ Rect = tuple[float, float, float, float]  # (x_lo, x_hi, y_lo, y_hi), world xy
 
 
 @dataclass(frozen=True)
-class SocksConfig:
+class SocksConfig(TaskConfig):
     """Sizes (m, kg), drawer dynamics and randomization ranges of the Socks task.
 
     The drawer body's origin is the centre of its tray floor's underside; ``drawer_closed_x`` is the x
@@ -80,9 +80,9 @@ class SocksConfig:
     finger_radius: float = 0.02
     obstacle_margin: float = 0.015  # m between a table sock's footprint and any obstacle
     rest_speed: float = 0.05  # m/s
-    max_steps: int = 260
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         hx, hy, hz = self.sock_half
         if min(self.sock_half) <= 0 or self.sock_mass <= 0:
             raise ValueError(f"Got {self.sock_half=} and {self.sock_mass=}; sizes and mass must be > 0.")
@@ -121,8 +121,6 @@ class SocksConfig:
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {name}={(lo, hi)}.")
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}.")
 
     # --- derived geometry (world frame) ----------------------------------------------------------
     @property
@@ -167,7 +165,6 @@ class SocksTask(Task):
 
     def __init__(self, cfg: SocksConfig = SocksConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         ix = c.drawer_inner_half[0]
         self.props = [

@@ -34,7 +34,6 @@ class OpenDrawerConfig(SocksConfig):
 
     start_opening: float = 0.0  # m out at the start (0: shut)
     open_fraction: float = 0.6  # of drawer_travel for success (the proposer's "open" threshold)
-    max_steps: int = 100
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -72,7 +71,6 @@ class OpenDrawerTask(SocksTask):
 class CloseDrawerConfig(SocksConfig):
     """Push the open drawer shut (it starts open, as in Socks)."""
 
-    max_steps: int = 100
 
 
 class CloseDrawerTask(SocksTask):
@@ -102,7 +100,6 @@ class PickSockConfig(SocksConfig):
     """Pick up a sock (either) and hold it ``lift_height`` above where it lay."""
 
     lift_height: float = 0.05  # m (the proposer's "pick" threshold)
-    max_steps: int = 80
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -139,7 +136,6 @@ class PickSockTask(SocksTask):
 class PressButtonConfig(KitchenConfig):
     """Press the rice cooker's button until it releases the lid."""
 
-    max_steps: int = 60
 
 
 class PressButtonTask(KitchenTask):
@@ -164,7 +160,6 @@ class CloseLidConfig(KitchenConfig):
     """Close the rice cooker's lid, which starts released and standing open at ``start_angle``."""
 
     start_angle: float = 1.4  # rad (= hold_angle: where the released lid's spring switches off)
-    max_steps: int = 100
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -207,7 +202,6 @@ class CloseLidTask(KitchenTask):
 class OpenDoorConfig(MicrowaveConfig):
     """Open the microwave's door past ``open_angle`` (it starts closed, as in Microwave)."""
 
-    max_steps: int = 150
 
 
 class OpenDoorTask(MicrowaveTask):

@@ -26,7 +26,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 BRUSH = "sweep/brush"
 DUSTPAN = "sweep/dustpan"
@@ -41,7 +41,7 @@ SIDES = {"left": 1.0, "right": -1.0}
 
 
 @dataclass(frozen=True)
-class SweepConfig:
+class SweepConfig(TaskConfig):
     """Sizes (m), masses (kg) and randomization ranges of the Sweep task.
 
     Positions of the layout are given in the dustpan frame (``u`` across, ``v`` along the sweep
@@ -85,13 +85,12 @@ class SweepConfig:
     #: (the tail of a stroke: the expert measured <= 1.5 cm at noise 0, <= 3.2 cm at noise 0.5); more is
     #: "sweeping on" (the paper's failure: a further stroke or a push through the pan goes >= 5 cm)
     sweep_on_travel: float = 0.04
-    max_steps: int = 220
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         positive = ("head_half", "handle_half", "grasp_height", "brush_mass", "pan_inner_half", "pan_wall",
                     "pan_lip", "pan_floor", "ramp_length", "side_wall_setback", "object_half", "object_mass",
-                    "object_friction", "brush_v", "object_clearance", "object_gap", "rest_speed", "sweep_on_travel",
-                    "max_steps")
+                    "object_friction", "brush_v", "object_clearance", "object_gap", "rest_speed", "sweep_on_travel")
         for name in positive:
             value = getattr(self, name)
             if any(x <= 0 for x in np.atleast_1d(value)):
@@ -166,7 +165,6 @@ class SweepTask(Task):
 
     def __init__(self, cfg: SweepConfig = SweepConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         c = cfg
         hx, hy, hz = c.head_half
         ri, rv = c.pan_inner_half

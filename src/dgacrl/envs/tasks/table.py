@@ -22,7 +22,7 @@ import numpy as np
 
 from dgacrl.envs.embodiments.base import Embodiment
 from dgacrl.envs.props import Prop
-from dgacrl.envs.tasks.base import Task, TaskStatus, in_contact, set_free_pose
+from dgacrl.envs.tasks.base import Task, TaskConfig, TaskStatus, in_contact, set_free_pose
 
 PREFIX = "table/"
 SPONGE = PREFIX + "sponge"
@@ -32,7 +32,7 @@ TABLE_GEOM = "table"  # the scene's table-top geom (envs/scene.py)
 
 
 @dataclass(frozen=True)
-class TableConfig:
+class TableConfig(TaskConfig):
     """Sizes (m, kg), the wiping rule and the randomization ranges of the Table task."""
 
     sponge_half: tuple[float, float, float] = (0.045, 0.025, 0.02)  # 9 × 5 × 4 cm
@@ -51,9 +51,9 @@ class TableConfig:
     place_clearance: float = 0.03
     rest_speed: float = 0.05  # m/s
     reach_distance: float = 0.06  # m between the grasp point and the sponge centre for "reached"
-    max_steps: int = 220
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if min(self.sponge_half) <= 0 or self.sponge_mass <= 0:
             raise ValueError(f"Got {self.sponge_half=} and {self.sponge_mass=}; sizes and mass must be > 0.")
         if min(self.stain_grid) < 1 or self.patch_size <= 0:
@@ -72,8 +72,6 @@ class TableConfig:
                 raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {name}={(lo, hi)}.")
         if self.sponge_abs_y_range[0] < 0:
             raise ValueError(f"sponge_abs_y_range holds |y| values, got {self.sponge_abs_y_range=}.")
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}.")
         if self.rest_speed <= 0 or self.reach_distance <= 0 or self.place_clearance < 0:
             raise ValueError(f"Need rest_speed > 0, reach_distance > 0 and place_clearance >= 0; got "
                              f"{self.rest_speed=}, {self.reach_distance=}, {self.place_clearance=}.")
@@ -93,7 +91,6 @@ class TableTask(Task):
 
     def __init__(self, cfg: TableConfig = TableConfig()):
         self.cfg = cfg
-        self.max_steps = cfg.max_steps
         sx, sy = cfg.stain_half
         self.props = [
             Prop(SPONGE, "sponge", cfg.sponge_half),
