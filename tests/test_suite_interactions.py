@@ -12,7 +12,7 @@ from dgacrl.envs import make_env
 from dgacrl.envs.registry import TASKS
 from dgacrl.envs.tasks.kitchen import BUTTON_SLIDE, LID_HINGE
 from dgacrl.envs.tasks.microwave import HINGE
-from dgacrl.envs.tasks.socks import DRAWER_JOINT, SOCKS
+from dgacrl.envs.tasks.socks import DRAWER_JOINT, DRAWER_TAB, SOCKS
 from dgacrl.envs.tasks.suite_interactions import (
     AFFORDANCE_OF,
     SUITE_INTERACTIONS,
@@ -42,8 +42,8 @@ def _set_joint(env, joint: str, q: float) -> None:
 
 
 def test_registered_with_stretch_and_hand_and_in_the_all_mixture():
-    for name in NAMES:  # open_drawer: the Stretch cannot drag the shut drawer out (hand only)
-        assert TASKS[name][1] == (("hand",) if name == "open_drawer" else ("stretch", "hand")) and name in EXPERTS
+    for name in NAMES:
+        assert TASKS[name][1] == ("stretch", "hand") and name in EXPERTS
     assert set(NAMES) <= set(RecordHumanConfig(out="x", mixture=["all"]).mixture_weights())
 
 
@@ -67,6 +67,30 @@ def test_expert_solves_seed_0_on_the_hand(name):
     out = expert_episode(env, make_expert(env), seed=0)
     assert out["info"][keys.SUCCESS] and len(out["actions"]) < env.unwrapped.task.max_steps
     assert out["subgoals"][-1] == len(env.unwrapped.task.subgoals)
+    env.close()
+
+
+@pytest.mark.parametrize("embodiment", ["stretch", "hand"])
+def test_open_drawer_expert_pinches_the_pull_tab_and_pulls(embodiment):
+    """The drawer comes out because the closed fingers hold its pull tab (both fingers on the tab geom
+    while it moves), not by friction on the panel: the same motion on both embodiments."""
+    env = make_env("open_drawer", embodiment)
+    base = env.unwrapped
+    m, d, tab = base.model, base.data, base.model.geom(DRAWER_TAB).id
+    expert = make_expert(env, noise=0.0, seed=0)
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        expert.reset()
+        pinched_while_moving, done = [], False
+        while not done:
+            before = base.task.opening(d)
+            obs, _, term, trunc, info = env.step(expert.act(obs))
+            done = term or trunc
+            if base.task.opening(d) > before + 0.005:
+                bodies = {m.geom_bodyid[c.geom1 if c.geom2 == tab else c.geom2]
+                          for c in d.contact[:d.ncon] if tab in (c.geom1, c.geom2)}
+                pinched_while_moving.append(len(bodies & {m.geom_bodyid[g] for g in base.embodiment.contact_geom_ids}) >= 2)
+        assert info[keys.SUCCESS] and len(pinched_while_moving) >= 5 and all(pinched_while_moving)
     env.close()
 
 

@@ -43,10 +43,8 @@ TASKS: dict[str, tuple[Callable[..., Task], tuple[str, ...]]] = {
     "microwave": (_task_factory(MicrowaveTask, MicrowaveConfig), ("stretch", "hand")),
     "table": (_task_factory(TableTask, TableConfig), ("stretch", "hand")),
     "basketball": (_task_factory(BasketballTask, BasketballConfig), ("stretch", "hand")),
-    # atomic interactions in the Socks, Kitchen and Microwave scenes (human-video corpus, proposer);
-    # open_drawer is hand-only: its expert drags the shut drawer out by friction on the panel's top,
-    # which the Stretch's gripper does not manage (0/20, docs/tasks.md)
-    **{name: (_task_factory(task_cls, cfg_cls), ("hand",) if name == "open_drawer" else ("stretch", "hand"))
+    # atomic interactions in the Socks, Kitchen and Microwave scenes (human-video corpus, proposer)
+    **{name: (_task_factory(task_cls, cfg_cls), ("stretch", "hand"))
        for name, (task_cls, cfg_cls) in SUITE_INTERACTIONS.items()},
 }
 EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {

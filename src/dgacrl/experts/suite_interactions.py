@@ -3,9 +3,8 @@
 Each runs the matching part of its full task's expert (the same phase builders, so the human corpus shows
 the same motions in the atomic and the full episodes) and then holds still until the task's success ends
 the episode: the drawer push of Socks, a sock pick of Socks, the button press and the lid push of Kitchen,
-the door opening of Microwave. Opening the shut drawer has no counterpart in Socks: the closed fingers
-press down on the top of the drawer's front panel and drag it out by friction (there is no handle, and
-with the drawer shut there is no room for a finger behind its panel).
+the door opening of Microwave. Opening the shut drawer has no counterpart in Socks (its drawer starts
+open): the fingers pinch the drawer's pull tab and pull.
 """
 
 from __future__ import annotations
@@ -35,38 +34,48 @@ def hold_phase(phases: list[Phase]) -> Phase:
     return Phase("hold", phases[-1].waypoint, tol=0.02, hold=1000, timeout=1000, noisy=False)
 
 
-def open_drawer_phases(cfg: OpenDrawerConfig, memo: StartMemo, hover: float = 0.12, press: float = 0.02,
-                       margin: float = 0.03, speed: float = 0.012) -> list[Phase]:
-    """Closed hand above the middle of the front panel's top edge → down onto it, commanded ``press`` (m)
-    into it (the pressing force gives the friction) → drag it towards the robot at ``speed`` (m per
-    step) until the drawer is ``margin`` (m) past the success opening → let go upwards."""
-    panel_top = cfg.drawer_lift + cfg.drawer_face_height
+def open_drawer_phases(cfg: OpenDrawerConfig, memo: StartMemo, hover: float = 0.1, pinch_back: float = 0.02,
+                       pinch_up: float = 0.012, margin: float = 0.03, speed: float = 0.012) -> list[Phase]:
+    """Open hand above the drawer's pull tab → down beside it (fingers opening across the tab, along y),
+    the grasp point ``pinch_back`` (m) behind the tab's front end and ``pinch_up`` above its bottom →
+    pinch → pull towards the robot at ``speed`` (m per step) until the drawer is ``margin`` (m) past the
+    success opening → let go and rise."""
     goal = cfg.open_fraction * cfg.drawer_travel + margin
+    tx, _, tz = cfg.tab_center
 
-    def panel(obs, z: float) -> np.ndarray:
-        p, _ = token_pose(obs, DRAWER_TOKEN)
-        return np.array([p[0] + cfg.face_offset + cfg.drawer_wall / 2, p[1], z])
+    def tab(obs, z: float | None = None) -> np.ndarray:
+        p, _ = token_pose(obs, DRAWER_TOKEN)  # the drawer's origin: the tray floor's underside
+        pinch_z = p[2] + tz - cfg.tab_height / 2 + pinch_up
+        return np.array([p[0] + tx - cfg.tab_length / 2 + pinch_back, p[1], pinch_z if z is None else z])
 
     def above(obs):
-        return panel(obs, hover), 0.0, 1.0
+        return tab(obs, tab(obs)[2] + hover), 0.0, 0.0
 
     def down(obs):
-        return panel(obs, panel_top - press), 0.0, 1.0
+        return tab(obs), 0.0, 0.0
 
-    def drag(obs):
+    def pinch(obs):
+        return tab(obs), 0.0, 1.0
+
+    def pull(obs):
         if opening(obs, cfg) >= goal:  # far enough: stay where the hand is
             return np.asarray(obs[keys.WRIST][:3], dtype=np.float64), 0.0, 1.0
         start = memo.start(obs, DRAWER_TOKEN)
-        x = start[0] + cfg.face_offset + cfg.drawer_wall / 2 - goal - 0.02
-        return np.array([x, start[1], panel_top - press]), 0.0, 1.0
+        grip = tab(obs)
+        return np.array([start[0] + tx - cfg.tab_length / 2 + pinch_back - goal - 0.02, grip[1], grip[2]]), 0.0, 1.0
+
+    def release(obs):
+        return memo.wrist(obs, "release"), 0.0, 0.0
 
     def up(obs):
-        return memo.wrist(obs, "up") + np.array([0.0, 0.0, 0.08]), 0.0, 1.0
+        return memo.wrist(obs, "release") + np.array([0.0, 0.0, 0.08]), 0.0, 0.0
 
     return [
-        Phase("approach", above, tol=0.02, timeout=40, max_step=0.035, group="drawer", yaw_tol=0.2),
-        Phase("press", down, tol=0.004, hold=4, timeout=12, max_step=0.015, group="drawer"),
-        Phase("drag", drag, tol=0.01, timeout=40, max_step=speed, group="drawer"),
+        Phase("approach", above, tol=0.015, timeout=40, max_step=0.035, group="tab", yaw_tol=0.15),
+        Phase("descend", down, tol=0.006, timeout=20, max_step=0.02, group="tab"),
+        Phase("pinch", pinch, tol=1.0, hold=5, timeout=8, group="tab"),
+        Phase("pull", pull, tol=0.01, timeout=40, max_step=speed, group="tab"),
+        Phase("release", release, tol=1.0, hold=3, timeout=5, noisy=False),
         Phase("up", up, tol=0.02, timeout=1000, max_step=0.03, noisy=False),
     ]
 

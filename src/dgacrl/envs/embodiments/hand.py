@@ -20,7 +20,12 @@ from dgacrl.envs.embodiments.base import Embodiment, Workspace, top_down_rotatio
 
 PREFIX = "hand/"
 FINGER_TRAVEL = 0.045  # m each finger moves from open (c = 0) to closed (c = 1)
-FINGER_Y = 0.058  # open finger offset from the grasp axis
+FINGER_Y = 0.058  # open finger axis offset from the grasp axis
+THUMB_RADIUS = 0.014
+INDEX_PAD_RADIUS = 0.0105  # the index's fingertip pad (its proximal segment is slimmer)
+#: both finger axes sit this much towards the thumb (−y) so that the grasp point lies midway between the
+#: pad *surfaces* of the thick thumb and the slim index (base.py's convention), not between their axes
+FINGER_SHIFT = (THUMB_RADIUS - INDEX_PAD_RADIUS) / 2
 PALM_OFFSET = 0.075  # palm centre sits this far behind the grasp point along -z (grasp frame)
 HOME_POS = np.array([0.45, 0.0, 0.35])
 SKIN = [0.87, 0.68, 0.56, 1.0]
@@ -48,17 +53,17 @@ class Hand(Embodiment):
         palm.add_geom(name=PREFIX + "knuckles", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.016, 0.04, 0],
                       pos=[0, 0, -PALM_OFFSET + 0.014], quat=[0.7071068, 0.7071068, 0, 0], mass=0.05, **geom)
         # Thumb: short and thick, on -y. Index: long and slim with a fingertip pad, on +y.
-        thumb = palm.add_body(name=PREFIX + "thumb", pos=[0, -FINGER_Y, 0], gravcomp=1.0)
+        thumb = palm.add_body(name=PREFIX + "thumb", pos=[0, -FINGER_Y - FINGER_SHIFT, 0], gravcomp=1.0)
         thumb.add_joint(name=PREFIX + "thumb", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
                         range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
-        thumb.add_geom(name=PREFIX + "thumb", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.014, 0, 0],
+        thumb.add_geom(name=PREFIX + "thumb", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[THUMB_RADIUS, 0, 0],
                        fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0.004, 0.0], mass=0.04, **geom)
-        index = palm.add_body(name=PREFIX + "index", pos=[0, FINGER_Y, 0], gravcomp=1.0)
+        index = palm.add_body(name=PREFIX + "index", pos=[0, FINGER_Y - FINGER_SHIFT, 0], gravcomp=1.0)
         index.add_joint(name=PREFIX + "index", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, -1, 0],
                         range=[0, FINGER_TRAVEL], damping=2.0, armature=0.01)
         index.add_geom(name=PREFIX + "index_proximal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.009, 0, 0],
                        fromto=[0, 0, -PALM_OFFSET + 0.01, 0, 0, -0.01], mass=0.02, **geom)
-        index.add_geom(name=PREFIX + "index_distal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0105, 0, 0],
+        index.add_geom(name=PREFIX + "index_distal", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[INDEX_PAD_RADIUS, 0, 0],
                        fromto=[0, 0, -0.01, 0, -0.004, 0.004], mass=0.01, **geom)
 
         spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1=PREFIX + "mocap", name2=PREFIX + "palm",

@@ -8,7 +8,8 @@ Success: both socks are inside the drawer and the drawer is fully closed.
 
 Scene (world frame: base at the origin looking along +x, table top z = 0): a static cabinet (top plate,
 two side walls, a back wall) whose drawer, an open-top tray on a slide joint along world x, opens
-towards the robot (−x); closing it is a push along +x on its front panel. The slide has damping and dry
+towards the robot (−x); closing it is a push along +x on its front panel, opening it a pull on the pull
+tab in the middle of that panel (a fin to pinch). The slide has damping and dry
 friction, so the drawer stays where it is pushed. A sock is a light rigid box (a rolled-up sock, not
 cloth). The basket is a static open box (its position changes per episode through ``model.body_pos``).
 """
@@ -28,6 +29,7 @@ PREFIX = "socks/"
 CABINET = PREFIX + "cabinet"
 DRAWER = PREFIX + "drawer"
 DRAWER_JOINT = PREFIX + "drawer_slide"
+DRAWER_TAB = PREFIX + "drawer_tab"  # the pull tab geom (part of the drawer body)
 SOCKS = (PREFIX + "sock_1", PREFIX + "sock_2")
 BASKET = PREFIX + "basket"
 #: rgba of the two socks (randomized colours of the paper are a rendering detail; the tokens carry none)
@@ -50,6 +52,11 @@ class SocksConfig(TaskConfig):
     drawer_wall: float = 0.008
     drawer_height: float = 0.05  # tray side walls, from the floor's underside
     drawer_face_height: float = 0.058  # front panel (pushed to close)
+    #: the pull tab: a fin on the middle of the front panel's outer face, its top flush with the panel's,
+    #: sticking out ``tab_length`` towards the robot; a gripper pinches its sides to pull the drawer out
+    tab_length: float = 0.05
+    tab_thickness: float = 0.012
+    tab_height: float = 0.028
     drawer_lift: float = 0.003  # gap between the tray and the table top
     drawer_closed_x: float = 0.49
     drawer_travel: float = 0.14
@@ -103,6 +110,9 @@ class SocksConfig(TaskConfig):
             raise ValueError(f"Got {self.drawer_height=} and {self.drawer_face_height=}: the tray walls "
                              f"must be taller than a sock ({2 * hz:.3f} m) plus the floor, and the front "
                              "panel at least as tall as the walls.")
+        if min(self.tab_length, self.tab_thickness, self.tab_height) <= 0 or self.tab_height > self.drawer_face_height:
+            raise ValueError(f"Got {self.tab_length=}, {self.tab_thickness=}, {self.tab_height=}: the pull tab "
+                             f"needs positive sizes and no more height than the front panel ({self.drawer_face_height}).")
         if self.cabinet_height <= self.drawer_lift + self.drawer_face_height + self.cabinet_wall:
             raise ValueError(f"Got {self.cabinet_height=}: the drawer (lift + face height + top plate "
                              f"= {self.drawer_lift + self.drawer_face_height + self.cabinet_wall:.3f} m) "
@@ -137,11 +147,16 @@ class SocksConfig(TaskConfig):
         x1 = self.drawer_closed_x + self.drawer_inner_half[0] + self.drawer_wall + 0.005 + self.cabinet_wall
         return (x0, x1, -self.cabinet_half_y, self.cabinet_half_y)
 
+    @property
+    def tab_center(self) -> tuple[float, float, float]:
+        """Centre of the pull tab in the drawer frame (x towards the back, z up from the floor's underside)."""
+        return (self.face_offset - self.tab_length / 2, 0.0, self.drawer_face_height - self.tab_height / 2)
+
     def tray_rect(self, opening: float) -> Rect:
-        """Outer footprint of the tray (with its front panel) at ``opening`` m out."""
+        """Outer footprint of the tray (with its front panel and pull tab) at ``opening`` m out."""
         cx = self.drawer_closed_x - opening
         ox = self.drawer_inner_half[0] + self.drawer_wall
-        return (cx - ox, cx + ox, -self.cabinet_half_y, self.cabinet_half_y)
+        return (cx - ox - self.tab_length, cx + ox, -self.cabinet_half_y, self.cabinet_half_y)
 
     def basket_rect(self, center: np.ndarray) -> Rect:
         o = self.basket_inner_half + self.basket_wall
@@ -210,6 +225,8 @@ class SocksTask(Task):
         fh = c.drawer_face_height / 2
         drawer.add_geom(size=[w, c.cabinet_half_y, fh], pos=[-(ix + w), 0, fh],
                         **{**tray, "rgba": [0.78, 0.66, 0.5, 1]})  # front panel
+        drawer.add_geom(name=DRAWER_TAB, size=[c.tab_length / 2, c.tab_thickness / 2, c.tab_height / 2],
+                        pos=list(c.tab_center), **{**tray, "rgba": [0.45, 0.32, 0.22, 1]})
         spec.add_exclude(bodyname1=DRAWER, bodyname2="world")
         spec.add_exclude(bodyname1=DRAWER, bodyname2=CABINET)
         # socks: light rigid boxes with free joints
