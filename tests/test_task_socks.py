@@ -131,6 +131,23 @@ def test_expert_solves_on_stretch():
     env.close()
 
 
+def test_stretch_picks_a_sock_lying_by_the_baskets_wall():
+    """Seed 22 puts a sock in the basket 1.2 cm from its centre towards the wall the open fingers face:
+    with fully open fingers (tips 9 cm from the grasp axis) the Stretch landed a finger on the wall and
+    never got the sock; pre-closed over the basket it does."""
+    env = ManipulationEnv(SocksTask(), Stretch())
+    expert = SocksExpert(noise=0.0, seed=0, cfg=env.task.cfg)
+    env.reset(seed=22)
+    task = env.task
+    i = task.sock_in_basket
+    assert i is not None
+    offset = env.data.xpos[task._sock_ids[i]][:2] - task.basket_xy
+    assert abs(offset[1]) > 0.01
+    stats = evaluate(env, expert.act, episodes=1, seed=22, reset=expert.reset)
+    assert stats.successes == 1, stats.as_dict()
+    env.close()
+
+
 def test_bad_configs_say_what_to_fix():
     with pytest.raises(ValueError, match="tray must hold two socks side by side"):
         SocksConfig(drawer_inner_half=(0.06, 0.03))

@@ -1,4 +1,5 @@
-"""Scripted expert for Socks: for each sock (token 1, then token 2) reach above it → descend → close →
+"""Scripted expert for Socks: for each sock (token 1, then token 2) reach above it (fingers pre-closed over
+the basket) → descend → close →
 lift → carry over its slot in the open drawer (yaw 0: the sock's long side along the tray) → lower
 until the fingertips clear the front panel → open (the sock drops in) → retreat; then close the hand,
 go down in front of the drawer's front panel and push it shut along +x → back off.
@@ -24,17 +25,23 @@ def opening(obs: dict, cfg: SocksConfig) -> float:
     return float(obs[keys.TOKENS][DRAWER_TOKEN][ARTICULATION]) * cfg.drawer_travel
 
 
-def pick_sock_phases(token: int, tag: str, hover: float = 0.1, carry_height: float = 0.15,
-                     grasp_dz: float = 0.003) -> list[Phase]:
-    """Above sock ``token`` → down to ``grasp_dz`` (m) above its centre → close → lift."""
+def pick_sock_phases(token: int, tag: str, cfg: SocksConfig, hover: float = 0.1, carry_height: float = 0.15,
+                     grasp_dz: float = 0.003, basket_closure: float = 0.25, raised: float = 0.004) -> list[Phase]:
+    """Above sock ``token`` → down to ``grasp_dz`` (m) above its centre → close → lift. A sock lying
+    ``raised`` (m) or more above a table sock's height (on the basket's floor) is approached with the
+    fingers pre-closed to ``basket_closure``, so that the open fingertips (the Stretch's reach 9 cm from
+    the grasp axis) stay clear of the basket's walls."""
+
+    def preshape(p) -> float:
+        return basket_closure if p[2] > cfg.sock_half[2] + raised else 0.0
 
     def above(obs):
         p, yaw = token_pose(obs, token)
-        return np.array([p[0], p[1], p[2] + hover]), grasp_yaw(yaw, np.pi), 0.0
+        return np.array([p[0], p[1], p[2] + hover]), grasp_yaw(yaw, np.pi), preshape(p)
 
     def at(obs):
         p, yaw = token_pose(obs, token)
-        return np.array([p[0], p[1], p[2] + grasp_dz]), grasp_yaw(yaw, np.pi), 0.0
+        return np.array([p[0], p[1], p[2] + grasp_dz]), grasp_yaw(yaw, np.pi), preshape(p)
 
     def close(obs):
         return at(obs)[0], None, 1.0
@@ -129,8 +136,8 @@ def close_drawer_phases(cfg: SocksConfig, standoff: float = 0.06, push_z: float 
 def socks_phases(cfg: SocksConfig = SocksConfig()) -> list[Phase]:
     """Both picks and places (sock 1 into the slot at −y, sock 2 at +y), then the push."""
     slot = cfg.drawer_inner_half[1] - cfg.sock_half[1] - 0.02
-    return (pick_sock_phases(SOCK_TOKENS[0], "1") + place_sock_phases(SOCK_TOKENS[0], -slot, "1", cfg)
-            + pick_sock_phases(SOCK_TOKENS[1], "2") + place_sock_phases(SOCK_TOKENS[1], slot, "2", cfg)
+    return (pick_sock_phases(SOCK_TOKENS[0], "1", cfg) + place_sock_phases(SOCK_TOKENS[0], -slot, "1", cfg)
+            + pick_sock_phases(SOCK_TOKENS[1], "2", cfg) + place_sock_phases(SOCK_TOKENS[1], slot, "2", cfg)
             + close_drawer_phases(cfg))
 
 

@@ -97,7 +97,7 @@ class PickSockExpert(WaypointExpert):
     """Socks' first pick (sock 1, on the table or in the basket), then hold it up."""
 
     def __init__(self, noise: float = 0.0, seed: int | None = None, cfg: PickSockConfig = PickSockConfig()):
-        phases = pick_sock_phases(SOCK_TOKENS[0], "1")
+        phases = pick_sock_phases(SOCK_TOKENS[0], "1", cfg)
         super().__init__(phases + [hold_phase(phases)], noise=noise, seed=seed)
 
 
