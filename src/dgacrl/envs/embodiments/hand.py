@@ -124,12 +124,11 @@ class Hand(Embodiment):
             mujoco.mj_step(model, data, n_substeps)
             return
         alpha = np.arange(1, n_substeps + 1) / n_substeps
-        positions = pos0 + alpha[:, None] * (pos1 - pos0)
-        quats = _slerp(quat0, quat1, alpha)
-        for k in range(n_substeps):
-            data.mocap_pos[i] = positions[k]
-            data.mocap_quat[i] = quats[k]
-            mujoco.mj_step(model, data)
+        targets = np.hstack([pos0 + alpha[:, None] * (pos1 - pos0), _slerp(quat0, quat1, alpha)])
+        pos, quat, step = data.mocap_pos[i], data.mocap_quat[i], mujoco.mj_step  # views into MjData
+        for target in targets:
+            pos[:], quat[:] = target[:3], target[3:]
+            step(model, data)
 
     def closure(self, model, data) -> float:
         return float(np.clip(np.mean(data.qpos[self._finger_qadr]) / FINGER_TRAVEL, 0.0, 1.0))

@@ -18,7 +18,7 @@ from dgacrl.envs.props import Prop
 
 #: Episode budgets, the one place they are set: control steps (0.1 s each) before the time limit cuts an
 #: episode of each task (``ManipulationEnv`` applies it; ``max_steps`` in a task's config overrides it
-#: for one env). The paper gives no episode durations; each budget is 2–3 times its scripted expert's
+#: for one env). The paper gives no episode durations; each budget is 1.8–3.7 times its scripted expert's
 #: mean length at noise 0 (docs/tasks.md "Episode budgets"), so a slow but correct policy is not cut off
 #: while a stuck one still ends.
 EPISODE_STEPS: dict[str, int] = {
