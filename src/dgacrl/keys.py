@@ -35,6 +35,10 @@ SUBGOAL = "subgoal"  # int, index of the current subgoal of the task
 INVALID = "invalid"  # bool, the simulator went unstable; the episode was ended
 CLIPPED = "clipped"  # bool, the commanded wrist target was clipped to the workspace
 
+IS_INIT = "is_init"  # bool [1], True on the first step of an episode (TorchRL's InitTracker)
+EPISODE_SEED = "episode_seed"  # int64, the env seed the episode was reset from (-1: a spare episode)
+POLICY_STEP = "policy_step"  # int64, the deployed policy's step in the episode (eval/policy_module.py)
+
 INFO_KEYS = (SUCCESS, SUBGOAL, INVALID, CLIPPED)
 OBSERVATION_KEYS = (TOKENS, TOKEN_MASK, POINTS, POINT_VISIBLE, WRIST)
 PIXEL_KEYS = (RGB, DEPTH)

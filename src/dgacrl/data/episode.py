@@ -224,18 +224,29 @@ def episode_from_steps(frames: list[dict], actions: list[np.ndarray], rewards: l
     T = len(frames)
     if not (len(actions) == len(rewards) == T):
         raise ValueError(f"Got {T} frames, {len(actions)} actions and {len(rewards)} rewards; they must match.")
-    def stack(key, dtype):
-        return torch.as_tensor(np.stack([f[key] for f in frames]), dtype=dtype)
+    fields = {k: torch.as_tensor(np.stack([f[k] for f in frames])) for k in frames[0]
+              if k in (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.WRIST, keys.RGB)}
+    td = TensorDict({**fields, keys.ACTION: torch.as_tensor(np.stack(actions)),
+                     keys.REWARD: torch.as_tensor(np.asarray(rewards))}, batch_size=[T])
+    return episode_from_frames(td, extrinsics)
+
+
+def episode_from_frames(frames: TensorDict, extrinsics: np.ndarray) -> TensorDict:
+    """The episode TensorDict ``[T]`` (``SCHEMA``) from frames ``[T]`` with the env's observation keys
+    (``points [T, Lp, H', 3]``, ...), ``action [T, 20]`` and ``reward [T]`` in the frame convention of
+    ``episode_from_steps`` (e.g. a collected episode, ``eval/collect.py``): tracks are each frame's newest
+    point positions, the camera extrinsics ``[4, 4]`` are repeated on every frame."""
+    T = frames.batch_size[0]
     td = TensorDict({
-        keys.TOKENS: stack(keys.TOKENS, torch.float32),
-        keys.TOKEN_MASK: stack(keys.TOKEN_MASK, torch.bool),
-        keys.TRACKS: torch.as_tensor(np.stack([f[keys.POINTS][:, -1] for f in frames]), dtype=torch.float32),
-        keys.TRACK_VISIBLE: torch.as_tensor(np.stack([f[keys.POINT_VISIBLE][:, -1] for f in frames])),
-        keys.WRIST: stack(keys.WRIST, torch.float32),
-        keys.ACTION: torch.as_tensor(np.stack(actions), dtype=torch.float32),
-        keys.REWARD: torch.as_tensor(np.asarray(rewards), dtype=torch.float32),
+        keys.TOKENS: frames[keys.TOKENS].to(torch.float32),
+        keys.TOKEN_MASK: frames[keys.TOKEN_MASK].to(torch.bool),
+        keys.TRACKS: frames[keys.POINTS][:, :, -1].to(torch.float32),
+        keys.TRACK_VISIBLE: frames[keys.POINT_VISIBLE][:, :, -1].to(torch.bool),
+        keys.WRIST: frames[keys.WRIST].to(torch.float32),
+        keys.ACTION: frames[keys.ACTION].to(torch.float32),
+        keys.REWARD: frames[keys.REWARD].to(torch.float32),
         keys.CAM_EXTRINSICS: torch.as_tensor(np.broadcast_to(extrinsics, (T, 4, 4)).copy(), dtype=torch.float32),
     }, batch_size=[T])
-    if keys.RGB in frames[0]:
-        td[keys.RGB] = stack(keys.RGB, torch.uint8)
+    if keys.RGB in frames.keys():
+        td[keys.RGB] = frames[keys.RGB].to(torch.uint8)
     return td

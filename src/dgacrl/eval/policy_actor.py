@@ -1,4 +1,10 @@
-"""Closed-loop deployment of a flow policy: receding-horizon action chunks from a live history."""
+"""Closed-loop deployment of a flow policy one step at a time: receding-horizon chunks from a live history.
+
+The step-by-step twin of the deployed TensorDict module (``eval/policy_module.py``, what rollouts run) for
+code that snapshots and restores the policy's state between steps (the probe, DGAC's simulator scorers, the
+adaptation controller): ``history.frames`` is its state, ``generator`` its noise. ``reset(seed)`` starts an
+episode whose noise is the module's for an episode of that seed (a test keeps the two identical).
+"""
 
 from __future__ import annotations
 
@@ -23,9 +29,12 @@ class PolicyActor:
         self.generator = torch.Generator().manual_seed(seed)
         self._queue: list[np.ndarray] = []
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode; with ``seed`` (the env's reset seed) its noise is ``Generator().manual_seed(seed)``'s."""
         self.history.reset()
         self._queue = []
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
 
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:

@@ -4,35 +4,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from dgacrl import keys
-from dgacrl.eval.stats import wilson_interval
-
-
-@dataclass
-class RolloutStats:
-    """Outcome of ``episodes`` rollouts: successes, invalid (unstable) episodes, mean length."""
-
-    episodes: int = 0
-    successes: int = 0
-    invalid: int = 0
-    steps: list[int] = field(default_factory=list)
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / max(self.episodes, 1)
-
-    @property
-    def ci95(self) -> tuple[float, float]:
-        return wilson_interval(self.successes, self.episodes)
-
-    def as_dict(self) -> dict:
-        lo, hi = self.ci95
-        return {"success_rate": self.success_rate, "successes": self.successes, "episodes": self.episodes,
-                "invalid": self.invalid, "ci95": [lo, hi], "mean_steps": float(np.mean(self.steps or [0]))}
+from dgacrl.eval.stats import RolloutStats
 
 
 def run_episode(env, act: Callable[[dict], np.ndarray], seed: int, reset: Callable[[], None] | None = None,

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+
+import numpy as np
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -16,3 +19,26 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     center = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, center - half), min(1.0, center + half)
+
+
+@dataclass
+class RolloutStats:
+    """Outcome of ``episodes`` rollouts: successes, invalid (unstable) episodes, mean length."""
+
+    episodes: int = 0
+    successes: int = 0
+    invalid: int = 0
+    steps: list[int] = field(default_factory=list)
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / max(self.episodes, 1)
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.episodes)
+
+    def as_dict(self) -> dict:
+        lo, hi = self.ci95
+        return {"success_rate": self.success_rate, "successes": self.successes, "episodes": self.episodes,
+                "invalid": self.invalid, "ci95": [lo, hi], "mean_steps": float(np.mean(self.steps or [0]))}

@@ -1,0 +1,184 @@
+"""Every episode of dgacrl runs here: TorchRL collectors over seeded envs, cut into per-seed episodes.
+
+``collect_episodes(env, policy, seeds)`` splits the seeds over ``core_budget`` workers (worker w resets its
+env from ``seeds[w::W]``, ``envs.torchrl_env.EpisodeSeeds``) and runs TorchRL's ``Collector`` in this process
+(one worker) or ``MultiSyncCollector`` over worker processes, each with its own copy of the policy module
+(``eval/policy_module.py``: its noise depends on the episode's seed only, so an episode is the same on any
+worker). The collected frames are cut at ``("next", "done")`` into ``CollectedEpisode``s, in seed order.
+
+Frame convention of ``CollectedEpisode.frames`` (T = steps + 1 frames, the on-disk episode format,
+``data/episode.py``): frame t is the observation at t (frame 0 after ``reset``), ``action[t]`` the action taken
+at t (the last frame repeats the previous one), ``reward[t]`` the reward on arriving at frame t.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import partial
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm import tqdm
+
+from dgacrl import keys
+from dgacrl.cores import CoreBudget, core_budget
+from dgacrl.envs.torchrl_env import SPARE_SEED, make_torchrl_env
+
+#: env steps each worker runs per collector batch (small: the last batch runs past the last episode)
+STEPS_PER_BATCH = 32
+#: how worker processes start: fork inherits the imported modules and the policy (a worker is up in well under
+#: a second; spawn re-imports torch, torchrl and MuJoCo, ~15 s on a busy 2-core machine)
+START_METHOD = "fork" if sys.platform == "linux" else "spawn"
+
+
+@contextmanager
+def _start_method(method: str) -> Iterator[None]:
+    """TorchRL's collectors start their workers with the global start method: ``method`` while they start."""
+    prev = mp.get_start_method(allow_none=True)
+    mp.set_start_method(method, force=True)
+    try:
+        yield
+    finally:
+        mp.set_start_method(prev, force=True)
+
+
+@dataclass(frozen=True)
+class RolloutEnv:
+    """What to build in each worker (picklable): ``make_torchrl_env(task, embodiment, obs=obs,
+    task_kwargs=task_kwargs, seeds=...)``."""
+
+    task: str
+    embodiment: str
+    obs: dict | None = None
+    task_kwargs: dict | None = None
+
+    def torchrl(self, seeds: Sequence[int] | None = None):
+        return make_torchrl_env(self.task, self.embodiment, seeds=seeds, **self._kwargs())
+
+    def gym(self):
+        """The gymnasium env (for metadata: instruction, camera, control period)."""
+        from dgacrl.envs import make_env
+
+        return make_env(self.task, self.embodiment, **self._kwargs())
+
+    def _kwargs(self) -> dict:
+        kw = {}
+        if self.obs is not None:
+            kw["obs"] = dict(self.obs)
+        if self.task_kwargs is not None:
+            kw["task_kwargs"] = dict(self.task_kwargs)
+        return kw
+
+
+@dataclass
+class CollectedEpisode:
+    """One episode: its reset ``seed``, ``success`` / ``invalid`` of the last step, ``steps`` control steps and
+    (``frames=True``) ``frames [steps + 1]`` with the observation keys, ``action [T, 20]``, ``reward [T]``."""
+
+    seed: int
+    success: bool
+    invalid: bool
+    steps: int
+    frames: TensorDict | None = None
+
+
+@dataclass
+class _Stream:
+    """The frames of one worker's episode in progress."""
+
+    parts: list[TensorDictBase] = field(default_factory=list)
+
+
+def _frame_keys(td: TensorDictBase) -> list[str]:
+    return [k for k in (*keys.OBSERVATION_KEYS, *keys.PIXEL_KEYS) if k in td.keys()]
+
+
+def _episode(steps: TensorDictBase, with_frames: bool) -> CollectedEpisode:
+    """``steps [n]``: the collector's steps of one episode (``is_init`` first, ``next.done`` last)."""
+    last = steps[-1]
+    seed = int(steps[0][keys.EPISODE_SEED])
+    ep = CollectedEpisode(seed=seed, success=bool(last[keys.NEXT, keys.SUCCESS]),
+                          invalid=bool(last[keys.NEXT, keys.INVALID]), steps=steps.batch_size[0])
+    if with_frames:
+        obs = _frame_keys(steps)
+        frames = torch.cat([steps.select(*obs), steps[-1:].get(keys.NEXT).select(*obs)])
+        frames[keys.ACTION] = torch.cat([steps[keys.ACTION], steps[keys.ACTION][-1:]]).to(torch.float32)
+        reward = steps[keys.NEXT, keys.REWARD].reshape(-1).to(torch.float32)
+        frames[keys.REWARD] = torch.cat([reward.new_zeros(1), reward])
+        ep.frames = frames.to_tensordict() if hasattr(frames, "to_tensordict") else frames
+    return ep
+
+
+def _cut(stream: _Stream, batch: TensorDictBase, with_frames: bool) -> list[CollectedEpisode]:
+    """Append a worker's batch ``[T]`` to its stream; return the episodes that ended in it."""
+    done = batch[keys.NEXT, keys.DONE].reshape(-1).nonzero().reshape(-1).tolist()
+    out, start = [], 0
+    keep = [*_frame_keys(batch), keys.ACTION, keys.EPISODE_SEED, keys.IS_INIT]
+    nxt = [(keys.NEXT, k) for k in (*_frame_keys(batch), keys.REWARD, keys.DONE, keys.SUCCESS, keys.INVALID)]
+    for end in done:
+        piece = batch[start:end + 1].select(*keep, *nxt)
+        steps = torch.cat([*stream.parts, piece]) if stream.parts else piece
+        stream.parts = []
+        if not bool(steps[0][keys.IS_INIT].all()):
+            raise RuntimeError("a collected episode does not start at is_init: the env must reset through "
+                               "InitTracker (envs.make_torchrl_env).")
+        out.append(_episode(steps, with_frames))
+        start = end + 1
+    if start < batch.batch_size[0]:
+        stream.parts.append(batch[start:].select(*keep, *nxt))
+    return out
+
+
+def collect_episodes(env: RolloutEnv, policy: TensorDictBase | Callable, seeds: Sequence[int],
+                     workers: int | None = None, threads: int | None = None, frames: bool = True,
+                     desc: str = "") -> list[CollectedEpisode]:
+    """One episode per seed of ``seeds`` (distinct) with ``policy`` (a TensorDict module reading the env's keys,
+    e.g. ``make_policy_module``); returns them in the order of ``seeds``. ``workers`` / ``threads``:
+    ``core_budget`` (None: from the usable cores). ``frames=False`` keeps only the outcome (evaluation)."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    seeds = [int(s) for s in seeds]
+    if len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):
+        raise ValueError(f"seeds must be distinct and >= 0, got {seeds}.")
+    if not seeds:
+        return []
+    budget: CoreBudget = core_budget(workers, threads, tasks=len(seeds))
+    W = budget.workers
+    prev_threads = budget.apply()
+    if W == 1:
+        # no pre-allocated buffers: they would be shaped by a dry call of the policy, which a stateful step actor
+        # (StepActorModule: an expert's generator) must not see
+        collector = Collector(env.torchrl(seeds), policy, frames_per_batch=STEPS_PER_BATCH, total_frames=-1,
+                              use_buffers=False)
+    else:
+        with _start_method(START_METHOD):  # the policy is fixed: workers keep a private copy (atomic)
+            collector = MultiSyncCollector(
+                [partial(env.torchrl, seeds[w::W]) for w in range(W)], policy, frames_per_batch=STEPS_PER_BATCH * W,
+                total_frames=-1, cat_results="stack", num_threads=1, num_sub_threads=budget.threads,
+                weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    wanted, got = set(seeds), {}
+    streams = [_Stream() for _ in range(W)]
+    bar = tqdm(total=len(seeds), desc=desc, leave=False, dynamic_ncols=True, disable=not desc)
+    try:
+        for batch in collector:
+            rows = [batch] if batch.batch_dims == 1 else batch.unbind(0)
+            for stream, row in zip(streams, rows):
+                for ep in _cut(stream, row, frames):
+                    if ep.seed == SPARE_SEED:
+                        continue
+                    if ep.seed not in wanted or ep.seed in got:
+                        raise RuntimeError(f"collected an episode of seed {ep.seed} that was not asked for once.")
+                    got[ep.seed] = ep
+                    bar.update(1)
+            if len(got) == len(seeds):
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+        torch.set_num_threads(prev_threads)
+    return [got[s] for s in seeds]
