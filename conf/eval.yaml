@@ -7,3 +7,4 @@ run: ???
 episodes: 50
 seed: 2000000   # first evaluation seed; must be >= 1,000,000 (disjoint from all training seeds)
 threads: 1
+workers: null   # evaluation worker processes, one torch thread each (null: the usable cores)

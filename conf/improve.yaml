@@ -22,6 +22,7 @@ policy_init: pretrained  # extraction starts from: pretrained (paper: same init 
 value_folds: 2        # cross-fitted V by episode (improve/crossfit.py); 1 = the paper's in-sample V
 execute: null         # actions played per sampled chunk (null: H // 2)
 threads: 1            # torch threads; >1 only on an otherwise idle machine (docs/platform.md: oversubscription)
+workers: null         # rollout/eval worker processes, one torch thread each (null: the usable cores; dgacrl/cores.py)
 dgac:
   n_candidates: 16    # paper N
   top_k: 8

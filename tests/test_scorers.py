@@ -21,16 +21,17 @@ MAX_STEPS = 24
 @pytest.fixture(scope="module")
 def failed(pretrained):  # noqa: F811
     """Two failed rollouts of the tiny policy on Box/Franka: ``(models, info, env, windows)``."""
-    from dgacrl.envs import make_env
-    from dgacrl.improve.rollouts import make_actor, record
+    from dgacrl.eval.collect import RolloutEnv
+    from dgacrl.improve.rollouts import make_policy, record
     from dgacrl.train.bundle import load_bundle
 
     models, info = load_bundle(pretrained)
-    env = make_env("box", "franka", obs={"history": info["window"].history, "n_points": info["config"].shapes.n_points},
-                   task_kwargs={"max_steps": MAX_STEPS})
+    renv = RolloutEnv("box", "franka", {"history": info["window"].history, "n_points": info["config"].shapes.n_points},
+                      {"max_steps": MAX_STEPS})
+    env = renv.gym()
     instruction = env.unwrapped.instruction
-    actor = make_actor(models["policy"], info, instruction, seed=5)
-    episodes, stats = record(env, actor.act, actor.reset, [11, 12], "rollout_iter1")
+    episodes, stats = record(renv, make_policy(models["policy"], info, instruction), [11, 12], "rollout_iter1",
+                             workers=1)
     assert len(episodes) == 2 and stats.successes == 0
     from dataclasses import replace
 

@@ -7,6 +7,8 @@ from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
+from dgacrl.seeds import EVAL_SEED_BASE
+
 
 def _task_embodiments(task: str) -> tuple[str, ...]:
     """The embodiments ``task`` runs on (``envs.registry.TASKS``); an unknown task raises naming the known."""
@@ -412,6 +414,8 @@ class ImproveConfig:
     value_folds: int = 2
     execute: Any = None
     threads: int = 1
+    #: rollout / evaluation worker processes (one torch thread each); None: the usable cores (dgacrl/cores.py)
+    workers: Any = None
     profile: ProfileSchema = field(default_factory=ProfileSchema)
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
@@ -439,7 +443,6 @@ class ImproveConfig:
     def validate(self) -> "ImproveConfig":
         from dgacrl.envs.registry import TASKS
         from dgacrl.improve.methods import get_method
-        from dgacrl.improve.rollouts import EVAL_SEED_BASE
 
         robots = _task_embodiments(self.task)
         if self.robot not in robots:
@@ -486,6 +489,10 @@ class ImproveConfig:
         from dgacrl.dgac.retrieval import make_similarity
 
         make_similarity(self.dgac.similarity, sigma_s=self.dgac.sigma_s)  # unknown name / bad sigma_s
+        from dgacrl.cores import core_budget
+
+        core_budget(self.workers)  # more workers than cores: says what to set
+        core_budget(1, self.threads)
         self.dgac.validate()
         self.trainer.validate()
         self.profile.validate()
@@ -502,9 +509,12 @@ class EvalConfig:
     episodes: int = 50
     seed: int = 2_000_000
     threads: int = 1
+    workers: Any = None  # evaluation worker processes (None: the usable cores, dgacrl/cores.py)
 
     def validate(self) -> "EvalConfig":
-        from dgacrl.improve.rollouts import EVAL_SEED_BASE
+        from dgacrl.cores import core_budget
+
+        core_budget(self.workers)
 
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got episodes={self.episodes}.")
@@ -554,7 +564,6 @@ class ProbeConfig:
     def validate(self) -> "ProbeConfig":
         import os
 
-        from dgacrl.improve.rollouts import EVAL_SEED_BASE
 
         for name, low in (("states", 1), ("candidates", 2), ("per_episode", 1), ("seed", EVAL_SEED_BASE),
                           ("threads", 1), ("workers", 1)):

@@ -25,7 +25,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     guidance = float(info["extra"].get("guidance", results["final"].get("guidance", 1.0)))
 
     class _Cfg:  # the bits of ImproveConfig evaluate_policy reads
-        task, robot, execute = results["task"], results["robot"], None
+        task, robot, execute, workers = results["task"], results["robot"], None, cfg.workers
 
     ev = evaluate_policy(_Cfg, models, info, cfg.episodes, cfg.seed, guidance, f"eval {run.name}")
     out = {"success_rate": ev["success_rate"], "ci95": ev["ci95"], "episodes": ev["episodes"], "seed": cfg.seed,

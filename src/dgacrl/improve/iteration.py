@@ -22,7 +22,7 @@ from dgacrl import keys
 from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
 from dgacrl.improve.methods import Method, extraction_steps
-from dgacrl.improve.rollouts import make_actor, record
+from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.train.bundle import load_bundle, save_bundle
 from dgacrl.train.module import LossWeights
 
@@ -46,13 +46,11 @@ class Progress:
 
 def collect_rollouts(cfg, models, info, store, k: int, seeds: list[int], guidance: float) -> dict:
     """Roll out the current policy on training seeds; route episodes to D_succ / D_fail."""
-    from dgacrl.improve.loop import _env, _instruction
+    from dgacrl.improve.loop import _instruction, _rollout_env
 
-    env = _env(cfg, info)
-    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=seeds[0],
-                       execute=cfg.execute)
-    episodes, stats = record(env, actor.act, actor.reset, seeds, f"rollout_iter{k}", desc=f"rollouts iter{k}")
-    env.close()
+    policy = make_policy(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
+    episodes, stats = record(_rollout_env(cfg, info), policy, seeds, f"rollout_iter{k}", desc=f"rollouts iter{k}",
+                             workers=cfg.workers)
     for td, meta in episodes:
         store.add_episode(td, meta, save=False)
     store.save()  # one commit: a crash before it leaves the store as it was

@@ -28,13 +28,10 @@ from dgacrl import keys
 from dgacrl.config import ImproveConfig, ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve.methods import get_method
-from dgacrl.improve.rollouts import EVAL_SEED_BASE, make_actor, record
+from dgacrl.improve.rollouts import make_policy, record
+from dgacrl.seeds import ADAPT_SEEDS, DEMO_SEEDS, EVAL_SEED_BASE, ROLLOUT_SEEDS, SEED_STRIDE  # noqa: F401
 from dgacrl.train.bundle import load_bundle, save_bundle
 from dgacrl.train.module import LossWeights
-
-#: seed offsets of the training-time env resets (all < EVAL_SEED_BASE for seed < 9)
-DEMO_SEEDS, ROLLOUT_SEEDS, ADAPT_SEEDS = 0, 20_000, 60_000
-SEED_STRIDE = 100_000
 
 
 def log(msg: str) -> None:
@@ -229,6 +226,14 @@ def _env(cfg: ImproveConfig, info: dict | None):
                                               "n_points": info["config"].shapes.n_points})
 
 
+def _rollout_env(cfg: ImproveConfig, info: dict):
+    """``_env`` as what the rollout workers build (``eval.collect.RolloutEnv``)."""
+    from dgacrl.eval.collect import RolloutEnv
+
+    return RolloutEnv(cfg.task, cfg.robot, {"history": info["window"].history,
+                                            "n_points": info["config"].shapes.n_points})
+
+
 def _instruction(cfg: ImproveConfig) -> str:
     from dgacrl.envs.registry import TASKS
 
@@ -240,11 +245,9 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
     """Success of the policy on evaluation seeds ``first_seed, ...`` (≥ EVAL_SEED_BASE)."""
     if first_seed < EVAL_SEED_BASE:
         raise ValueError(f"evaluation seed {first_seed} overlaps the training seeds (< {EVAL_SEED_BASE}).")
-    env = _env(cfg, info)
-    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=first_seed,
-                       execute=cfg.execute)
-    _, stats = record(env, actor.act, actor.reset, list(range(first_seed, first_seed + episodes)), "eval", desc=desc)
-    env.close()
+    policy = make_policy(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
+    _, stats = record(_rollout_env(cfg, info), policy, list(range(first_seed, first_seed + episodes)), "eval",
+                      desc=desc, workers=cfg.workers, frames=False)
     lo, hi = stats.ci95
     return {"success_rate": stats.success_rate, "successes": stats.successes, "episodes": stats.episodes,
             "ci95": [lo, hi], "invalid": stats.invalid}
@@ -318,12 +321,15 @@ def run_improve(cfg: ImproveConfig) -> dict:
 
     # --- 25 successful expert demos (teleoperation surrogate) -> D_succ, I = 1 -------------------------
     if not stages.done("demos"):
+        from dgacrl.eval.policy_module import StepActorModule
+
         env = _env(cfg, info)
-        expert = make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS)
+        expert = StepActorModule(make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS))
         demos, seed = [], base_seed + DEMO_SEEDS
-        while len(demos) < p.demos:
+        while len(demos) < p.demos:  # the expert's generator goes on from call to call: one in-process worker
             need = p.demos - len(demos)
-            eps, _ = record(env, expert.act, expert.reset, list(range(seed, seed + need)), "demo", keep="success")
+            eps, _ = record(_rollout_env(cfg, info), expert, list(range(seed, seed + need)), "demo", keep="success",
+                            workers=1)
             demos += eps
             seed += need
             if seed - base_seed > 20 * p.demos:
