@@ -478,14 +478,14 @@ def test_replay_subgoals_reads_the_simulator_and_detects_divergence():
 
 
 def test_bc_trains_the_null_branch_with_the_cfgrl_dropout(monkeypatch, tmp_path):
-    from dgacrl.improve import loop
+    from dgacrl.improve import policy_update
 
     models, _ = tiny_models()
     seen = {}
-    monkeypatch.setattr(loop, "load_bundle", lambda path: ({"policy": models.policy}, {}))
+    monkeypatch.setattr(policy_update, "load_bundle", lambda path: ({"policy": models.policy}, {}))
     monkeypatch.setattr("dgacrl.train.fit.fit",
                         lambda *a, policy_objective=None, **k: seen.update(obj=policy_objective))
-    loop.train_policy(_improve_cfg(p_uncond=0.2), tmp_path / "init.pt", None, tmp_path / "bc", "bc", 1)
+    policy_update.train_policy(_improve_cfg(p_uncond=0.2), tmp_path / "init.pt", None, tmp_path / "bc", "bc", 1)
     assert isinstance(seen["obj"], FlowBCLoss) and seen["obj"].indicator_dropout == 0.2
-    loop.train_policy(_improve_cfg(bc_uncond=False), tmp_path / "init.pt", None, tmp_path / "bc", "bc", 1)
+    policy_update.train_policy(_improve_cfg(bc_uncond=False), tmp_path / "init.pt", None, tmp_path / "bc", "bc", 1)
     assert seen["obj"] is None  # the plain BC loss: no null branch (the human prior stays there)

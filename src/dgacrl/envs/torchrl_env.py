@@ -19,7 +19,8 @@ from torchrl.envs.gym_like import default_info_dict_reader
 
 from dgacrl import keys
 
-#: ``episode_seed`` of an episode run after the scheduled seeds ran out (a collector's spare episode)
+#: ``episode_seed`` of an episode run after the scheduled seeds ran out (a collector's spare episode; any
+#: negative seed is a spare: collectors give worker w the spare seed -1 - w)
 SPARE_SEED = -1
 
 
@@ -27,22 +28,25 @@ class EpisodeSeeds(gym.Wrapper):
     """Resets episode k from its own seed: ``seeds[k]``, or (``seeds`` None) the k-th draw of
     ``default_rng(seed)``; after a finite ``seeds`` runs out, episodes are spares (``SPARE_SEED``, reset from
     the env's own generator) that collectors run on while other workers finish. ``reset(seed=s)`` still
-    resets from ``s``. ``info["episode_seed"]`` holds the episode's seed at every step."""
+    resets from ``s``. ``info["episode_seed"]`` holds the episode's seed at every step (``spare``, < 0, on spares)."""
 
-    def __init__(self, env: gym.Env, seeds: Iterable[int] | None = None, seed: int | None = None):
+    def __init__(self, env: gym.Env, seeds: Iterable[int] | None = None, seed: int | None = None,
+                 spare: int = SPARE_SEED):
         super().__init__(env)
+        if spare >= 0:
+            raise ValueError(f"the spare episodes' seed must be negative (seeds are >= 0), got spare={spare}.")
         self._seeds = None if seeds is None else iter([int(s) for s in seeds])
         self._rng = np.random.default_rng(seed)
-        self.episode_seed = SPARE_SEED
+        self.spare = self.episode_seed = int(spare)
 
     def _next_seed(self) -> int:
         if self._seeds is None:
             return int(self._rng.integers(2**31 - 1))
-        return next(self._seeds, SPARE_SEED)
+        return next(self._seeds, self.spare)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self.episode_seed = self._next_seed() if seed is None else int(seed)
-        obs, info = self.env.reset(seed=None if self.episode_seed == SPARE_SEED else self.episode_seed,
+        obs, info = self.env.reset(seed=None if self.episode_seed < 0 else self.episode_seed,
                                    options=options)
         return obs, {**info, keys.EPISODE_SEED: np.int64(self.episode_seed)}
 
@@ -53,14 +57,14 @@ class EpisodeSeeds(gym.Wrapper):
 
 def make_torchrl_env(task: str = "box", embodiment: str = "franka", seed: int | None = None,
                      device: str | torch.device = "cpu", seeds: Iterable[int] | None = None,
-                     **kwargs) -> TransformedEnv:
+                     spare: int = SPARE_SEED, **kwargs) -> TransformedEnv:
     """``make_env(...)`` as a TorchRL env: ``GymWrapper`` + ``InitTracker``; ``success``, ``subgoal``,
     ``invalid``, ``clipped`` and ``episode_seed`` from ``info`` are written to the step TensorDict (scalars).
-    Episodes are reset from ``seeds`` in order (then spares, ``episode_seed = -1``), or from seeds drawn from
+    Episodes are reset from ``seeds`` in order (then spares, ``episode_seed = spare``), or from seeds drawn from
     ``default_rng(seed)`` (``EpisodeSeeds``). ``kwargs`` go to ``make_env`` (``obs``, ``task_kwargs``, ...)."""
     from dgacrl.envs.registry import make_env
 
-    base = GymWrapper(EpisodeSeeds(make_env(task=task, embodiment=embodiment, **kwargs), seeds, seed), device=device)
+    base = GymWrapper(EpisodeSeeds(make_env(task=task, embodiment=embodiment, **kwargs), seeds, seed, spare), device=device)
     info_spec = Composite(
         {
             keys.SUCCESS: Unbounded(shape=(), dtype=torch.bool),

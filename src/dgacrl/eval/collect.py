@@ -1,8 +1,9 @@
 """Every episode of dgacrl runs here: TorchRL collectors over seeded envs, cut into per-seed episodes.
 
 ``collect_episodes(env, policy, seeds)`` splits the seeds over ``core_budget`` workers (worker w resets its
-env from ``seeds[w::W]``, ``envs.torchrl_env.EpisodeSeeds``) and runs TorchRL's ``Collector`` in this process
-(one worker) or ``MultiSyncCollector`` over worker processes, each with its own copy of the policy module
+env from ``seeds[w::W]``, then runs spare episodes of seed -1 - w; ``envs.torchrl_env.EpisodeSeeds``) and runs
+TorchRL's ``Collector`` in this process (one worker) or ``MultiAsyncCollector`` over worker processes (each
+delivers its batches as they are ready: no worker waits for another), each with its own copy of the policy module
 (``eval/policy_module.py``: its noise depends on the episode's seed only, so an episode is the same on any
 worker). The collected frames are cut at ``("next", "done")`` into ``CollectedEpisode``s, in seed order.
 
@@ -56,8 +57,8 @@ class RolloutEnv:
     obs: dict | None = None
     task_kwargs: dict | None = None
 
-    def torchrl(self, seeds: Sequence[int] | None = None):
-        return make_torchrl_env(self.task, self.embodiment, seeds=seeds, **self._kwargs())
+    def torchrl(self, seeds: Sequence[int] | None = None, spare: int = SPARE_SEED):
+        return make_torchrl_env(self.task, self.embodiment, seeds=seeds, spare=spare, **self._kwargs())
 
     def gym(self):
         """The gymnasium env (for metadata: instruction, camera, control period)."""
@@ -139,7 +140,7 @@ def collect_episodes(env: RolloutEnv, policy: TensorDictBase | Callable, seeds: 
     """One episode per seed of ``seeds`` (distinct) with ``policy`` (a TensorDict module reading the env's keys,
     e.g. ``make_policy_module``); returns them in the order of ``seeds``. ``workers`` / ``threads``:
     ``core_budget`` (None: from the usable cores). ``frames=False`` keeps only the outcome (evaluation)."""
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     seeds = [int(s) for s in seeds]
@@ -157,24 +158,24 @@ def collect_episodes(env: RolloutEnv, policy: TensorDictBase | Callable, seeds: 
                               use_buffers=False)
     else:
         with _start_method(START_METHOD):  # the policy is fixed: workers keep a private copy (atomic)
-            collector = MultiSyncCollector(
-                [partial(env.torchrl, seeds[w::W]) for w in range(W)], policy, frames_per_batch=STEPS_PER_BATCH * W,
-                total_frames=-1, cat_results="stack", num_threads=1, num_sub_threads=budget.threads,
+            collector = MultiAsyncCollector(
+                [partial(env.torchrl, seeds[w::W], -1 - w) for w in range(W)], policy,
+                frames_per_batch=STEPS_PER_BATCH, total_frames=-1, num_threads=1, num_sub_threads=budget.threads,
                 weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    worker = {s: w for w in range(W) for s in seeds[w::W]} | {-1 - w: w for w in range(W)}
     wanted, got = set(seeds), {}
     streams = [_Stream() for _ in range(W)]
     bar = tqdm(total=len(seeds), desc=desc, leave=False, dynamic_ncols=True, disable=not desc)
     try:
         for batch in collector:
-            rows = [batch] if batch.batch_dims == 1 else batch.unbind(0)
-            for stream, row in zip(streams, rows):
-                for ep in _cut(stream, row, frames):
-                    if ep.seed == SPARE_SEED:
-                        continue
-                    if ep.seed not in wanted or ep.seed in got:
-                        raise RuntimeError(f"collected an episode of seed {ep.seed} that was not asked for once.")
-                    got[ep.seed] = ep
-                    bar.update(1)
+            stream = streams[worker[int(batch[0][keys.EPISODE_SEED])]]  # a batch is one worker's steps
+            for ep in _cut(stream, batch, frames):
+                if ep.seed < 0:  # a spare episode
+                    continue
+                if ep.seed not in wanted or ep.seed in got:
+                    raise RuntimeError(f"collected an episode of seed {ep.seed} that was not asked for once.")
+                got[ep.seed] = ep
+                bar.update(1)
             if len(got) == len(seeds):
                 break
     finally:

@@ -25,7 +25,6 @@ from torchrl.modules import MultiStepActorWrapper
 
 from dgacrl import keys
 from dgacrl.data.windows import WindowConfig
-from dgacrl.envs.torchrl_env import SPARE_SEED
 from dgacrl.geometry import ACTION_DIM
 
 #: (observation key, history key) pairs ObservationHistory stacks
@@ -210,7 +209,7 @@ class StepActorModule(TensorDictModuleBase):
     module for an unbatched env: ``reset()`` on ``is_init``, then ``action [20]`` from the observation keys (as
     numpy arrays, what the gymnasium env returns). Its state lives in the actor, so it runs in this process
     (``collect_episodes(..., workers=1)``), where it carries on from episode to episode as the actor would; a
-    spare episode (``episode_seed`` -1, run after the seeds ran out and never kept) holds the wrist still
+    spare episode (``episode_seed`` < 0, run after the seeds ran out and never kept) holds the wrist still
     without calling the actor, so the next collection goes on from the actor's state after the last seed."""
 
     def __init__(self, actor):
@@ -222,7 +221,7 @@ class StepActorModule(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims:
             raise ValueError(f"StepActorModule drives one unbatched env, got a batch {tuple(td.batch_size)}.")
-        spare = keys.EPISODE_SEED in td.keys() and int(td.get(keys.EPISODE_SEED)) == SPARE_SEED
+        spare = keys.EPISODE_SEED in td.keys() and int(td.get(keys.EPISODE_SEED)) < 0
         if spare:
             td.set(keys.ACTION, td.get(keys.WRIST).to(torch.float32).clone())
             return td

@@ -22,6 +22,8 @@ from dgacrl import keys
 from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
 from dgacrl.improve.methods import Method, extraction_steps
+from dgacrl.improve.policy_update import train_policy
+from dgacrl.improve.run_setup import log, rollout_env, run_env, task_instruction, trainer_settings
 from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.train.bundle import load_bundle, save_bundle
 from dgacrl.train.module import LossWeights
@@ -46,10 +48,8 @@ class Progress:
 
 def collect_rollouts(cfg, models, info, store, k: int, seeds: list[int], guidance: float) -> dict:
     """Roll out the current policy on training seeds; route episodes to D_succ / D_fail."""
-    from dgacrl.improve.loop import _instruction, _rollout_env
-
-    policy = make_policy(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
-    episodes, stats = record(_rollout_env(cfg, info), policy, seeds, f"rollout_iter{k}", desc=f"rollouts iter{k}",
+    policy = make_policy(models["policy"], info, task_instruction(cfg), guidance=guidance, execute=cfg.execute)
+    episodes, stats = record(rollout_env(cfg, info), policy, seeds, f"rollout_iter{k}", desc=f"rollouts iter{k}",
                              workers=cfg.workers)
     for td, meta in episodes:
         store.add_episode(td, meta, save=False)
@@ -59,13 +59,12 @@ def collect_rollouts(cfg, models, info, store, k: int, seeds: list[int], guidanc
 
 def finetune_dynamics_value(cfg, models, info, all_set: EpisodeWindows, out: Path, steps: int) -> None:
     """Fine-tune f and V on all collected data (paper: TD loss ×10), in place."""
-    from dgacrl.improve.loop import _trainer_cfg
     from dgacrl.train.fit import fit
 
     if steps <= 0:
         return
     fit(models, all_set, LossWeights(policy=0.0, dynamics=1.0, value=1.0, td=10.0), steps, str(out),
-        _trainer_cfg(cfg), seed=cfg.seed)
+        trainer_settings(cfg), seed=cfg.seed)
 
 
 def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, store, info: dict | None = None,
@@ -167,15 +166,14 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
 def simulator_scorer(cfg, models, info: dict, all_set: EpisodeWindows, guidance: float):
     """``(env, SimulatorScorer)`` for ``cfg.dgac.scorer`` in {simulator, rollout}: the run's env and V; for
     ``rollout`` also the current policy's actor (``guidance``, ``cfg.execute``) to continue the episodes."""
-    from dgacrl.improve.loop import _env, _instruction
     from dgacrl.improve.rollouts import make_actor
     from dgacrl.improve.sim_scorer import SimulatorScorer
 
-    env = _env(cfg, info)
-    instruction_id = all_set.vocab.id(_instruction(cfg))
+    env = run_env(cfg, info)
+    instruction_id = all_set.vocab.id(task_instruction(cfg))
     actor = None
     if cfg.dgac.scorer == "rollout":
-        actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
+        actor = make_actor(models["policy"], info, task_instruction(cfg), guidance=guidance, execute=cfg.execute)
     try:
         return env, SimulatorScorer(cfg.dgac.scorer, env, all_set, models["value"], instruction_id, actor=actor,
                                     seed=cfg.seed)
@@ -220,8 +218,6 @@ def crossfit_values(cfg, current: Path, models, all_set: EpisodeWindows, out: Pa
     """The iteration's cross-fitted V (``cfg.value_folds`` folds): each V_k starts from the V of ``current`` (before
     this iteration's fine-tuning) and is fine-tuned ``finetune_steps`` without fold k; kept in ``out/crossfit.pt``
     so a resumed iteration judges with the same models."""
-    from dgacrl.improve.loop import _trainer_cfg
-
     path = out / "crossfit.pt"
     before, _ = load_bundle(current)
     if path.is_file():
@@ -234,7 +230,7 @@ def crossfit_values(cfg, current: Path, models, all_set: EpisodeWindows, out: Pa
             v.load_state_dict(state)
         return CrossFitValue([v.eval() for v in values], saved["fold"])
     crossfit = fit_crossfit_values(before["value"], models, all_set, cfg.value_folds, cfg.profile.finetune_steps,
-                                   out / "crossfit", _trainer_cfg(cfg), seed=cfg.seed)
+                                   out / "crossfit", trainer_settings(cfg), seed=cfg.seed)
     tmp = path.with_name(path.name + ".tmp")
     torch.save({"folds": cfg.value_folds, "fold": crossfit.fold,
                 "states": [v.state_dict() for v in crossfit.values]}, tmp)
@@ -252,8 +248,6 @@ def extraction_windows(method: Method, all_set: EpisodeWindows) -> torch.Tensor:
 
 def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path, out: Path, seeds: list[int],
                   guidance: float) -> dict:
-    from dgacrl.improve.loop import log, train_policy
-
     out.mkdir(parents=True, exist_ok=True)
     prog = Progress(out)
     models, info = load_bundle(current)

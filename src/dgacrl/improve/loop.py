@@ -24,18 +24,16 @@ from pathlib import Path
 
 import torch
 
-from dgacrl import keys
 from dgacrl.config import ImproveConfig, ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
+from dgacrl.improve.iteration import run_iteration
 from dgacrl.improve.methods import get_method
+from dgacrl.improve.policy_update import train_policy
 from dgacrl.improve.rollouts import make_policy, record
+from dgacrl.improve.run_setup import log, rollout_env as _rollout_env, run_env as _env  # noqa: F401
+from dgacrl.improve.run_setup import task_instruction as _instruction, trainer_settings as _trainer_cfg  # noqa: F401
 from dgacrl.seeds import ADAPT_SEEDS, DEMO_SEEDS, EVAL_SEED_BASE, ROLLOUT_SEEDS, SEED_STRIDE  # noqa: F401
 from dgacrl.train.bundle import load_bundle, save_bundle
-from dgacrl.train.module import LossWeights
-
-
-def log(msg: str) -> None:
-    print(f"[improve] {msg}", flush=True)
 
 
 #: the settings a resumed run must share with the stored one (``stages.json``'s ``config``)
@@ -105,10 +103,6 @@ def open_store(cfg: ImproveConfig, info: dict):
     from dgacrl.data.experience import ExperienceStore
 
     return ExperienceStore.open(Path(cfg.out) / "store", _fingerprint(cfg, info))
-
-
-def _trainer_cfg(cfg: ImproveConfig):
-    return replace(cfg.trainer, batch_size=cfg.profile.batch_size)
 
 
 def _fingerprint(cfg: ImproveConfig, info: dict) -> dict:
@@ -216,30 +210,6 @@ def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
 
 
 # --- helpers of the task stages ----------------------------------------------------------------------
-def _env(cfg: ImproveConfig, info: dict | None):
-    """The task's env, observing what the bundle's models read (``info``; None: the env's defaults)."""
-    from dgacrl.envs import make_env
-
-    if info is None:
-        return make_env(cfg.task, cfg.robot)
-    return make_env(cfg.task, cfg.robot, obs={"history": info["window"].history,
-                                              "n_points": info["config"].shapes.n_points})
-
-
-def _rollout_env(cfg: ImproveConfig, info: dict):
-    """``_env`` as what the rollout workers build (``eval.collect.RolloutEnv``)."""
-    from dgacrl.eval.collect import RolloutEnv
-
-    return RolloutEnv(cfg.task, cfg.robot, {"history": info["window"].history,
-                                            "n_points": info["config"].shapes.n_points})
-
-
-def _instruction(cfg: ImproveConfig) -> str:
-    from dgacrl.envs.registry import TASKS
-
-    return TASKS[cfg.task][0]().instruction
-
-
 def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed: int, guidance: float,
                     desc: str) -> dict:
     """Success of the policy on evaluation seeds ``first_seed, ...`` (≥ EVAL_SEED_BASE)."""
@@ -251,27 +221,6 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
     lo, hi = stats.ci95
     return {"success_rate": stats.success_rate, "successes": stats.successes, "episodes": stats.episodes,
             "ci95": [lo, hi], "invalid": stats.invalid}
-
-
-def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective: str, steps: int):
-    """Policy extraction from the human-pretrained initialization (paper: same init every iteration)."""
-    from dgacrl.objectives import FlowBCLoss
-    from dgacrl.train.fit import fit
-
-    models, info = load_bundle(init)
-    policy = models["policy"]
-    if objective == "cfgrl":
-        loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)
-    elif objective == "awr":
-        loss = FlowBCLoss(policy, weight_key=keys.SAMPLE_WEIGHT)
-    elif cfg.cfgrl.bc_uncond:  # BC: the null branch learns the demos too, so CFG contrasts with BC, not the hand
-        loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)
-    else:
-        loss = None
-    policy.train()
-    fit(models, train_set, LossWeights(policy=1.0, dynamics=0.0, value=0.0), steps, str(out), _trainer_cfg(cfg),
-        policy_objective=loss, seed=cfg.seed)
-    return models["policy"]
 
 
 def _with_policy(bundle: Path, policy, out: Path, extra: dict) -> Path:
@@ -362,8 +311,6 @@ def run_improve(cfg: ImproveConfig) -> dict:
     guidance = 1.0
 
     if method.loop:
-        from dgacrl.improve.iteration import run_iteration
-
         for k in range(1, p.iterations + 1):
             name = f"iter{k}"
             done = stages.done(name)

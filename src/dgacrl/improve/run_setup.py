@@ -1,0 +1,41 @@
+"""What every stage of a ``dgacrl improve`` run builds the same way: its env, its instruction, its trainer
+settings and its log line (shared by ``improve/loop.py``, ``improve/iteration.py`` and the analysis tools)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from dgacrl.config import ImproveConfig, TrainerSchema
+from dgacrl.eval.collect import RolloutEnv
+
+
+def log(msg: str) -> None:
+    print(f"[improve] {msg}", flush=True)
+
+
+def run_env(cfg: ImproveConfig, info: dict | None):
+    """The task's gymnasium env, observing what the bundle's models read (``info``; None: the env's defaults)."""
+    from dgacrl.envs import make_env
+
+    if info is None:
+        return make_env(cfg.task, cfg.robot)
+    return make_env(cfg.task, cfg.robot, obs={"history": info["window"].history,
+                                              "n_points": info["config"].shapes.n_points})
+
+
+def rollout_env(cfg: ImproveConfig, info: dict) -> RolloutEnv:
+    """``run_env`` as what the rollout workers build (``eval.collect.RolloutEnv``)."""
+    return RolloutEnv(cfg.task, cfg.robot, {"history": info["window"].history,
+                                            "n_points": info["config"].shapes.n_points})
+
+
+def task_instruction(cfg: ImproveConfig) -> str:
+    """The instruction of ``cfg.task`` (what the demos, rollouts and evaluation are conditioned on)."""
+    from dgacrl.envs.registry import TASKS
+
+    return TASKS[cfg.task][0]().instruction
+
+
+def trainer_settings(cfg: ImproveConfig) -> TrainerSchema:
+    """``cfg.trainer`` with the profile's batch size (the steps are set per stage)."""
+    return replace(cfg.trainer, batch_size=cfg.profile.batch_size)

@@ -1,0 +1,80 @@
+"""Evaluation wall time: TorchRL collectors on W workers vs. the sequential step loop, measured in one run.
+
+Both play a bundle's policy (``make_policy_module`` / its step-by-step twin ``PolicyActor``) on the same
+evaluation seeds; the episode of a seed is the same on both paths (noise from the episode's seed), so the
+tool also checks that successes and lengths agree seed by seed. Goal: ratio >= 1.7 on 2 cores.
+
+    python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --guidance 1.5]
+
+``BUNDLE``: a ``models.pt`` of ``dgacrl improve`` (e.g. ``RUN/final_policy.pt``) or ``dgacrl pretrain``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+
+def sequential(env, actor, seeds: list[int]) -> list[tuple[bool, int]]:
+    """The loop the collectors replaced: one gymnasium episode after another in this process."""
+    from dgacrl import keys
+    from dgacrl.eval.rollout import run_episode
+
+    out = []
+    for s in seeds:
+        info = run_episode(env, actor.act, s, reset=lambda s=s: actor.reset(s))
+        out.append((bool(info[keys.SUCCESS]), int(info["steps"])))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("bundle")
+    ap.add_argument("--task", default="box")
+    ap.add_argument("--robot", default="franka")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=1_000_000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--guidance", type=float, default=None, help="CFG weight (default: the bundle's, else 1)")
+    args = ap.parse_args()
+
+    import torch
+
+    from dgacrl.eval.collect import RolloutEnv, collect_episodes
+    from dgacrl.eval.policy_actor import PolicyActor
+    from dgacrl.eval.policy_module import make_policy_module
+    from dgacrl.train.bundle import load_bundle
+
+    torch.set_num_threads(1)
+    models, info = load_bundle(args.bundle)
+    guidance = args.guidance if args.guidance is not None else float(info["extra"].get("guidance", 1.0))
+    env = RolloutEnv(args.task, args.robot, {"history": info["window"].history,
+                                             "n_points": info["config"].shapes.n_points})
+    gym_env = env.gym()
+    iid = info["vocab"].id(gym_env.unwrapped.instruction)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+
+    t0 = time.perf_counter()
+    actor = PolicyActor(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
+    loop = sequential(gym_env, actor, seeds)
+    t_loop = time.perf_counter() - t0
+
+    policy = make_policy_module(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
+    t0 = time.perf_counter()
+    collected = collect_episodes(env, policy, seeds, workers=args.workers, frames=False)
+    t_coll = time.perf_counter() - t0
+
+    same = [(e.success, e.steps) == ref for e, ref in zip(collected, loop, strict=True)]
+    steps = sum(n for _, n in loop)
+    result = {"task": args.task, "robot": args.robot, "episodes": args.episodes, "first_seed": args.seed,
+              "guidance": guidance, "workers": args.workers, "steps": steps,
+              "sequential_s": round(t_loop, 1), "collectors_s": round(t_coll, 1), "ratio": round(t_loop / t_coll, 2),
+              "successes_sequential": sum(s for s, _ in loop), "successes_collectors": sum(e.success for e in collected),
+              "same_per_seed": all(same), "differing_seeds": [s for s, ok in zip(seeds, same) if not ok],
+              "steps_per_worker": [sum(n for _, n in loop[w::args.workers]) for w in range(args.workers)]}
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
