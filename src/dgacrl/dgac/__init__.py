@@ -7,9 +7,11 @@ dgac = DGACTransform(policy, dynamics, value, DGACConfig(n_candidates=16, select
 dgac.set_reference(succ_windows)          # D_succ windows [M]
 repaired = dgac(failed_windows)           # [B]: action_chunk relabeled where td["repaired"]
 rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), transform=dgac)   # relabels on sample()
+# on a buffer of collector frames (SliceSampler): Compose(FrameWindows(H', H, instruction_id=i), dgac)
 ```
 """
 
+from dgacrl.dgac.frame_windows import FrameWindows
 from dgacrl.dgac.retrieval import SIMILARITIES, Similarity, make_similarity, recoverable, retrieve, value_topk
 from dgacrl.dgac.selection import SELECTIONS, TRANSFORM_MODES, valid_selections
 from dgacrl.dgac.transform import EMPTY_BANK, DGACConfig, DGACTransform
@@ -21,6 +23,7 @@ __all__ = [
     "TRANSFORM_MODES",
     "DGACConfig",
     "DGACTransform",
+    "FrameWindows",
     "Similarity",
     "make_similarity",
     "recoverable",

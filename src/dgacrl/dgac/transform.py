@@ -225,10 +225,20 @@ class DGACTransform(Transform):
         self._bank = bank
         return self
 
+    def clone(self) -> DGACTransform:
+        """A copy sharing the models and the reference bank, with a generator of its own (at this one's state)
+        and counters of its own: drawing from or counting in one leaves the other as it was."""
+        other = super().clone()
+        other._generator = torch.Generator()
+        other._generator.set_state(self._generator.get_state())
+        other._counts = dict(self._counts)
+        return other
+
     # --- TorchRL hooks ---------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Replay-buffer ``sample`` / offline use: relabel ``tensordict [B]`` (see class docstring)."""
-        return self._call(tensordict)
+        """Replay-buffer ``sample`` / offline use: ``tensordict [B]`` relabeled (see class docstring), as a new
+        TensorDict (a shallow copy: the input keeps its keys and values)."""
+        return self._call(tensordict.copy())
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Identity: a buffer's ``extend`` stores the original failed windows, never relabeled ones."""
