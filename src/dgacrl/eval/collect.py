@@ -2,7 +2,7 @@
 
 ``collect_episodes(env, policy, seeds)`` splits the seeds over ``core_budget`` workers (worker w resets its
 env from ``seeds[w::W]``, then runs spare episodes of seed -1 - w; ``envs.torchrl_env.EpisodeSeeds``) and runs
-TorchRL's ``Collector`` in this process (one worker) or ``MultiAsyncCollector`` over worker processes (each
+TorchRL's ``env.rollout`` in this process (one worker) or ``MultiAsyncCollector`` over worker processes (each
 delivers its batches as they are ready: no worker waits for another), each with its own copy of the policy module
 (``eval/policy_module.py``: its noise depends on the episode's seed only, so an episode is the same on any
 worker). The collected frames are cut at ``("next", "done")`` into ``CollectedEpisode``s, in seed order.
@@ -77,13 +77,15 @@ class RolloutEnv:
 
 @dataclass
 class CollectedEpisode:
-    """One episode: its reset ``seed``, ``success`` / ``invalid`` of the last step, ``steps`` control steps and
-    (``frames=True``) ``frames [steps + 1]`` with the observation keys, ``action [T, 20]``, ``reward [T]``."""
+    """One episode: its reset ``seed``, ``success`` / ``invalid`` / ``subgoal`` of the last step, ``steps``
+    control steps and (``frames=True``) ``frames [steps + 1]`` with the observation keys, ``action [T, 20]``,
+    ``reward [T]``."""
 
     seed: int
     success: bool
     invalid: bool
     steps: int
+    subgoal: int = 0
     frames: TensorDict | None = None
 
 
@@ -103,7 +105,8 @@ def _episode(steps: TensorDictBase, with_frames: bool) -> CollectedEpisode:
     last = steps[-1]
     seed = int(steps[0][keys.EPISODE_SEED])
     ep = CollectedEpisode(seed=seed, success=bool(last[keys.NEXT, keys.SUCCESS]),
-                          invalid=bool(last[keys.NEXT, keys.INVALID]), steps=steps.batch_size[0])
+                          invalid=bool(last[keys.NEXT, keys.INVALID]), steps=steps.batch_size[0],
+                          subgoal=int(last[keys.NEXT, keys.SUBGOAL]))
     if with_frames:
         obs = _frame_keys(steps)
         frames = torch.cat([steps.select(*obs), steps[-1:].get(keys.NEXT).select(*obs)])
@@ -119,7 +122,8 @@ def _cut(stream: _Stream, batch: TensorDictBase, with_frames: bool) -> list[Coll
     done = batch[keys.NEXT, keys.DONE].reshape(-1).nonzero().reshape(-1).tolist()
     out, start = [], 0
     keep = [*_frame_keys(batch), keys.ACTION, keys.EPISODE_SEED, keys.IS_INIT]
-    nxt = [(keys.NEXT, k) for k in (*_frame_keys(batch), keys.REWARD, keys.DONE, keys.SUCCESS, keys.INVALID)]
+    nxt = [(keys.NEXT, k) for k in (*_frame_keys(batch), keys.REWARD, keys.DONE, keys.SUCCESS, keys.INVALID,
+                                    keys.SUBGOAL)]
     for end in done:
         piece = batch[start:end + 1].select(*keep, *nxt)
         steps = torch.cat([*stream.parts, piece]) if stream.parts else piece
@@ -134,38 +138,81 @@ def _cut(stream: _Stream, batch: TensorDictBase, with_frames: bool) -> list[Coll
     return out
 
 
-def collect_episodes(env: RolloutEnv, policy: TensorDictBase | Callable, seeds: Sequence[int],
-                     workers: int | None = None, threads: int | None = None, frames: bool = True,
-                     desc: str = "") -> list[CollectedEpisode]:
+def collect_episodes(env, policy: TensorDictBase | Callable, seeds: Sequence[int], workers: int | None = None,
+                     threads: int | None = None, frames: bool = True, desc: str = "",
+                     on_episode: Callable[[CollectedEpisode], None] | None = None) -> list[CollectedEpisode]:
     """One episode per seed of ``seeds`` (distinct) with ``policy`` (a TensorDict module reading the env's keys,
-    e.g. ``make_policy_module``); returns them in the order of ``seeds``. ``workers`` / ``threads``:
-    ``core_budget`` (None: from the usable cores). ``frames=False`` keeps only the outcome (evaluation)."""
-    from torchrl.collectors import Collector, MultiAsyncCollector
-    from torchrl.weight_update import SharedMemWeightSyncScheme
-
+    e.g. ``make_policy_module``); returns them in the order of ``seeds``. ``env``: a ``RolloutEnv`` (built in
+    each worker), or a gymnasium env instance (run in this process: one worker). ``workers`` / ``threads``:
+    ``core_budget`` (None: from the usable cores). One worker runs TorchRL's ``env.rollout`` episode after
+    episode in this process (what a stateful ``StepActorModule`` needs); more run ``MultiAsyncCollector``.
+    ``frames=False`` keeps only the outcome (evaluation); ``on_episode(ep)`` is called as episodes finish."""
     seeds = [int(s) for s in seeds]
     if len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {seeds}.")
     if not seeds:
         return []
-    budget: CoreBudget = core_budget(workers, threads, tasks=len(seeds))
-    W = budget.workers
+    in_process = not isinstance(env, RolloutEnv)
+    if in_process and workers not in (None, 1):
+        raise ValueError(f"an env instance runs in this process: set workers=1 (or null), got workers={workers}; "
+                         "give a RolloutEnv to spread the episodes over worker processes.")
+    budget: CoreBudget = core_budget(1 if in_process else workers, threads, tasks=len(seeds))
+    bar = tqdm(total=len(seeds), desc=desc, leave=False, dynamic_ncols=True, disable=not desc)
+
+    def done(ep: CollectedEpisode) -> None:
+        bar.update(1)
+        if on_episode is not None:
+            on_episode(ep)
+
     prev_threads = budget.apply()
-    if W == 1:
-        # no pre-allocated buffers: they would be shaped by a dry call of the policy, which a stateful step actor
-        # (StepActorModule: an expert's generator) must not see
-        collector = Collector(env.torchrl(seeds), policy, frames_per_batch=STEPS_PER_BATCH, total_frames=-1,
-                              use_buffers=False)
-    else:
-        with _start_method(START_METHOD):  # the policy is fixed: workers keep a private copy (atomic)
-            collector = MultiAsyncCollector(
-                [partial(env.torchrl, seeds[w::W], -1 - w) for w in range(W)], policy,
-                frames_per_batch=STEPS_PER_BATCH, total_frames=-1, num_threads=1, num_sub_threads=budget.threads,
-                weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    try:
+        if budget.workers == 1:
+            return _in_process(env, policy, seeds, frames, done)
+        return _on_workers(env, policy, seeds, budget, frames, done)
+    finally:
+        bar.close()
+        torch.set_num_threads(prev_threads)
+
+
+#: the longest episode ``env.rollout`` runs (the tasks' time limits are far below)
+MAX_EPISODE_STEPS = 100_000
+
+
+def _in_process(env, policy, seeds: list[int], frames: bool, done: Callable) -> list[CollectedEpisode]:
+    """Episode after episode in this process with TorchRL's ``env.rollout`` (each resets from the next seed)."""
+    from dgacrl.envs.torchrl_env import as_torchrl_env
+
+    tenv = env.torchrl(seeds) if isinstance(env, RolloutEnv) else as_torchrl_env(env, seeds)
+    out = []
+    try:
+        for seed in seeds:
+            td = tenv.rollout(MAX_EPISODE_STEPS, policy, break_when_any_done=True)
+            ep = _episode(td, frames)
+            if ep.seed != seed:
+                raise RuntimeError(f"the env reset from seed {ep.seed}, not {seed}: reset it only through rollouts.")
+            out.append(ep)
+            done(ep)
+    finally:
+        if isinstance(env, RolloutEnv):
+            tenv.close()
+    return out
+
+
+def _on_workers(env: RolloutEnv, policy, seeds: list[int], budget: CoreBudget, frames: bool,
+                done: Callable) -> list[CollectedEpisode]:
+    """``MultiAsyncCollector`` over ``budget.workers`` processes; worker w runs ``seeds[w::W]``, then spares."""
+    from torchrl.collectors import MultiAsyncCollector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    W = budget.workers
+    with _start_method(START_METHOD):  # the policy is fixed: workers keep a private copy (atomic)
+        collector = MultiAsyncCollector(
+            [partial(env.torchrl, seeds[w::W], -1 - w) for w in range(W)], policy,
+            frames_per_batch=STEPS_PER_BATCH, total_frames=-1, num_threads=1, num_sub_threads=budget.threads,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
     worker = {s: w for w in range(W) for s in seeds[w::W]} | {-1 - w: w for w in range(W)}
     wanted, got = set(seeds), {}
     streams = [_Stream() for _ in range(W)]
-    bar = tqdm(total=len(seeds), desc=desc, leave=False, dynamic_ncols=True, disable=not desc)
     try:
         for batch in collector:
             stream = streams[worker[int(batch[0][keys.EPISODE_SEED])]]  # a batch is one worker's steps
@@ -175,11 +222,9 @@ def collect_episodes(env: RolloutEnv, policy: TensorDictBase | Callable, seeds: 
                 if ep.seed not in wanted or ep.seed in got:
                     raise RuntimeError(f"collected an episode of seed {ep.seed} that was not asked for once.")
                 got[ep.seed] = ep
-                bar.update(1)
+                done(ep)
             if len(got) == len(seeds):
                 break
     finally:
-        bar.close()
         collector.shutdown()
-        torch.set_num_threads(prev_threads)
     return [got[s] for s in seeds]
