@@ -295,7 +295,7 @@ def test_action_variation_is_recorded_and_reproducible(corpus):
     for _ in range(2):
         env = rec.env(spec)
         expert = hr.make_human_expert(env, spec)
-        runs.append((hr.rollout(env, expert, spec.seed)["actions"], dict(expert.counts)))
+        runs.append((hr.rollout(env, expert, spec.seed).frames[keys.ACTION].numpy(), dict(expert.counts)))
     rec.close()
     np.testing.assert_array_equal(np.array(runs[0][0]), np.array(runs[1][0]))
     assert runs[0][1] == runs[1][1]

@@ -108,7 +108,8 @@ def test_expert_demos_continue_the_experts_generator():
     """A scripted expert runs in this process and carries its generator across episodes, as before."""
     env = RolloutEnv("box", "franka", task_kwargs={"max_steps": 60})
     gym_env = env.gym()
-    module = StepActorModule(make_expert(gym_env, noise=0.5, seed=3))
+    demo = make_expert(gym_env, noise=0.5, seed=3)
+    module = StepActorModule(demo.act, demo.reset)
     first, _ = record(env, module, [7, 8], "demo", workers=1)
     second, _ = record(env, module, [9], "demo", workers=1)
     expert = make_expert(gym_env, noise=0.5, seed=3)
@@ -139,3 +140,28 @@ def test_bad_input_says_what_to_set(deployed, monkeypatch):
         collect_episodes(env, policy, [1, 1])
     with pytest.raises(ValueError, match="execute must be in"):
         make_policy_module(models["policy"], info["window"], iid, execute=info["window"].chunk + 1)
+
+
+def test_human_recorder_rollout_replays_the_loop_with_rgb():
+    """The floating hand's episode (experts/human_recorder.rollout) collected through TorchRL equals the gymnasium
+    loop it replaced, camera frames included."""
+    from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig
+    from dgacrl.envs import make_env
+    from dgacrl.experts import human_recorder as hr
+
+    spec = hr.sample_spec(np.random.default_rng([0, 2, 0]), RecordHumanConfig(out="x").mixture_weights(),
+                          HumanVariabilityConfig())
+    env = make_env(spec.task, hr.EMBODIMENT, task_kwargs=spec.task_kwargs)
+    ep = hr.rollout(env, hr.make_human_expert(env, spec), spec.seed, rgb_size=(24, 32))
+    expert = hr.make_human_expert(env, spec)
+    obs, _ = env.reset(seed=spec.seed)
+    frames, actions = [env.render_camera(24, 32)], []
+    while True:
+        actions.append(expert.act(obs))
+        obs, _, terminated, truncated, _ = env.step(actions[-1])
+        frames.append(env.render_camera(24, 32))
+        if terminated or truncated:
+            break
+    assert ep.steps == len(actions)
+    assert torch.equal(ep.frames[keys.ACTION][:-1], torch.as_tensor(np.stack(actions), dtype=torch.float32))
+    assert torch.equal(ep.frames[keys.RGB], torch.as_tensor(np.stack(frames)))

@@ -73,6 +73,41 @@ class EpisodeSeeds:
         self.env.close()
 
 
+class CameraFrames:
+    """``env`` with the head camera's RGB ``[h, w, 3]`` uint8 added to every observation (``rgb``), as the
+    recorders of human videos store it (``ManipulationEnv.render_camera``)."""
+
+    def __init__(self, env, size: tuple[int, int]):
+        self.env, self.size = env, (int(size[0]), int(size[1]))
+
+    @property
+    def unwrapped(self):
+        return self.env.unwrapped
+
+    @property
+    def observation_space(self) -> gym.spaces.Dict:
+        base = getattr(self.env, "observation_space", None) or self.env.unwrapped.observation_space
+        return gym.spaces.Dict({**base.spaces, keys.RGB: gym.spaces.Box(0, 255, (*self.size, 3), np.uint8)})
+
+    @property
+    def action_space(self) -> gym.spaces.Box:
+        return getattr(self.env, "action_space", None) or self.env.unwrapped.action_space
+
+    def _frame(self, obs: dict) -> dict:
+        return {**obs, keys.RGB: self.env.unwrapped.render_camera(*self.size)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._frame(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._frame(obs), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        self.env.close()
+
+
 #: info entries written to every step: (key, dtype)
 INFO_SPECS = ((keys.SUCCESS, torch.bool), (keys.SUBGOAL, torch.int64), (keys.INVALID, torch.bool),
               (keys.CLIPPED, torch.bool), (keys.EPISODE_SEED, torch.int64))

@@ -18,6 +18,9 @@ write ``is_init`` and ``episode_seed``); ``check_policy_env`` says what an env l
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -205,16 +208,16 @@ def check_policy_env(policy: TensorDictModuleBase, env) -> None:
 
 
 class StepActorModule(TensorDictModuleBase):
-    """A step-by-step actor (``reset()``, ``act(obs dict) -> [20]``, e.g. a scripted expert) as a TensorDict
-    module for an unbatched env: ``reset()`` on ``is_init``, then ``action [20]`` from the observation keys (as
-    numpy arrays, what the gymnasium env returns). Its state lives in the actor, so it runs in this process
+    """A step-by-step actor (``act(obs dict) -> [20]``, e.g. a scripted expert's ``act``; ``reset()`` called on
+    ``is_init`` if given) as a TensorDict module for an unbatched env: ``action [20]`` from the observation keys
+    (as numpy arrays, what the gymnasium env returns). Its state lives in the actor, so it runs in this process
     (``collect_episodes(..., workers=1)``), where it carries on from episode to episode as the actor would; a
     spare episode (``episode_seed`` < 0, run after the seeds ran out and never kept) holds the wrist still
     without calling the actor, so the next collection goes on from the actor's state after the last seed."""
 
-    def __init__(self, actor):
+    def __init__(self, act: Callable[[dict], np.ndarray], reset: Callable[[], None] | None = None):
         super().__init__()
-        self.actor = actor
+        self.act, self.reset = act, reset
         self.in_keys = [*keys.OBSERVATION_KEYS, keys.IS_INIT]
         self.out_keys = [keys.ACTION]
 
@@ -225,8 +228,8 @@ class StepActorModule(TensorDictModuleBase):
         if spare:
             td.set(keys.ACTION, td.get(keys.WRIST).to(torch.float32).clone())
             return td
-        if bool(_init_mask(td)):
-            self.actor.reset()
+        if self.reset is not None and bool(_init_mask(td)):
+            self.reset()
         obs = {k: td.get(k).numpy() for k in (*keys.OBSERVATION_KEYS, *keys.PIXEL_KEYS) if k in td.keys()}
-        td.set(keys.ACTION, torch.as_tensor(self.actor.act(obs), dtype=torch.float32))
+        td.set(keys.ACTION, torch.as_tensor(np.asarray(self.act(obs), dtype=np.float32)))
         return td

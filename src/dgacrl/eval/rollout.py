@@ -1,4 +1,5 @@
-"""Closed-loop rollouts of any policy (``act(obs) -> [20]``) with success statistics and videos."""
+"""Closed-loop rollouts of a step-by-step policy (``act(obs) -> [20]``): success statistics (through TorchRL,
+``eval/collect.py``) and, for videos, single episodes with head-camera frames."""
 
 from __future__ import annotations
 
@@ -7,14 +8,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from dgacrl import keys
 from dgacrl.eval.stats import RolloutStats
 
 
 def run_episode(env, act: Callable[[dict], np.ndarray], seed: int, reset: Callable[[], None] | None = None,
                 frames: list | None = None, frame_size: tuple[int, int] = (120, 160)) -> dict:
-    """One episode from ``env.reset(seed=seed)``; returns the final ``info`` plus ``steps``.
-    With ``frames`` (a list) head-camera RGB frames are appended to it."""
+    """One episode from ``env.reset(seed=seed)`` stepping the gymnasium env directly (videos; the sequential
+    baseline of ``tools/bench_rollouts.py``); returns the final ``info`` plus ``steps``. With ``frames`` (a list)
+    head-camera RGB frames are appended to it."""
     obs, info = env.reset(seed=seed)
     if reset is not None:
         reset()
@@ -34,18 +35,26 @@ def run_episode(env, act: Callable[[dict], np.ndarray], seed: int, reset: Callab
 def evaluate(env, act: Callable[[dict], np.ndarray], episodes: int, seed: int,
              reset: Callable[[], None] | None = None, progress: Callable[[int, RolloutStats], None] | None = None
              ) -> RolloutStats:
-    """Run ``episodes`` episodes on seeds ``seed, seed + 1, ...``."""
+    """Run ``episodes`` episodes on seeds ``seed, seed + 1, ...`` of the gymnasium ``env`` through TorchRL in this
+    process (``collect_episodes``; ``act`` / ``reset`` as a ``StepActorModule``, so a scripted expert carries its
+    generator from episode to episode); ``progress(i, stats)`` after each."""
+    from dgacrl.eval.collect import collect_episodes
+    from dgacrl.eval.policy_module import StepActorModule
+
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes=}")
     stats = RolloutStats()
-    for i in range(episodes):
-        info = run_episode(env, act, seed + i, reset=reset)
+
+    def count(ep) -> None:
         stats.episodes += 1
-        stats.successes += int(bool(info[keys.SUCCESS]))
-        stats.invalid += int(bool(info[keys.INVALID]))
-        stats.steps.append(info["steps"])
+        stats.successes += int(ep.success)
+        stats.invalid += int(ep.invalid)
+        stats.steps.append(ep.steps)
         if progress is not None:
-            progress(i, stats)
+            progress(stats.episodes - 1, stats)
+
+    collect_episodes(env, StepActorModule(act, reset), list(range(seed, seed + episodes)), workers=1, frames=False,
+                     on_episode=count)
     return stats
 
 

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dgacrl import keys
 from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig
-from dgacrl.data.episode import EPISODE_PREFIX, META_FILE, episode_from_steps, make_meta, save_episode
+from dgacrl.data.episode import EPISODE_PREFIX, META_FILE, episode_from_frames, make_meta, save_episode
+from dgacrl.eval.collect import CollectedEpisode
 from dgacrl.experts.variation import EVENTS, VariedExpert, total_counts
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
@@ -123,29 +123,19 @@ def make_human_expert(env, spec: EpisodeSpec, var: HumanVariabilityConfig | None
                         seed=spec.seed)
 
 
-def rollout(env, expert: WaypointExpert | VariedExpert, seed: int, rgb_size: tuple[int, int] | None = None) -> dict | None:
-    """One episode from ``env.reset(seed)``: ``frames`` (T obs dicts), ``actions`` [T × 20],
-    ``rewards`` [T] (the frame convention of this module), ``info`` (last step). None if it went
-    invalid (simulator instability)."""
-    obs, info = env.reset(seed=seed)
-    base = env.unwrapped
+def rollout(env, expert: WaypointExpert | VariedExpert, seed: int,
+            rgb_size: tuple[int, int] | None = None) -> CollectedEpisode | None:
+    """One episode of ``expert.act`` (not reset: the caller built it for the episode) from ``env.reset(seed)``,
+    collected through TorchRL in this process (``collect_episodes``): its ``frames [T]`` hold the observation
+    keys (``rgb [T, h, w, 3]`` with ``rgb_size``), ``action`` and ``reward`` in the frame convention of this
+    module. None if it went invalid (simulator instability)."""
+    from dgacrl.envs.torchrl_env import CameraFrames
+    from dgacrl.eval.collect import collect_episodes
+    from dgacrl.eval.policy_module import StepActorModule
 
-    def frame(o):
-        return {**o, keys.RGB: base.render_camera(*rgb_size)} if rgb_size else o
-
-    frames, actions, rewards = [frame(obs)], [], [0.0]
-    while True:
-        action = expert.act(obs)
-        obs, reward, terminated, truncated, info = env.step(action)
-        if info[keys.INVALID]:
-            return None
-        frames.append(frame(obs))
-        actions.append(np.asarray(action, dtype=np.float32))
-        rewards.append(float(reward))
-        if terminated or truncated:
-            break
-    actions.append(actions[-1])
-    return {"frames": frames, "actions": actions, "rewards": rewards, "info": info}
+    ep = collect_episodes(CameraFrames(env, rgb_size) if rgb_size else env, StepActorModule(expert.act), [seed],
+                          workers=1)[0]
+    return None if ep.invalid else ep
 
 
 def next_index(out: str | os.PathLike) -> int:
@@ -188,10 +178,10 @@ class HumanRecorder:
             if ep is None:
                 continue
             K, T_cam = env.camera_matrices(h, w)
-            td = episode_from_steps(ep["frames"], ep["actions"], ep["rewards"], T_cam)
-            success = bool(ep["info"][keys.SUCCESS])
+            td = episode_from_frames(ep.frames, T_cam)
+            success = ep.success
             meta = make_meta(
-                len(ep["frames"]), success, env.instruction, spec.task, EMBODIMENT, env.control_dt, K,
+                ep.steps + 1, success, env.instruction, spec.task, EMBODIMENT, env.control_dt, K,
                 source=SOURCE, seed=spec.seed, noise=spec.noise, index=index, attempt=attempt,
                 corpus_seed=cfg.seed, task_kwargs=spec.task_kwargs, speed=spec.speed,
                 approach_yaw=spec.approach_yaw, approach_height=spec.approach_height,

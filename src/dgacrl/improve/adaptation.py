@@ -36,7 +36,7 @@ from tensordict import TensorDict
 
 from dgacrl import keys
 from dgacrl.data.episode import (
-    episode_from_steps,
+    episode_from_frames,
     list_episodes,
     load_episode,
     make_meta,
@@ -225,17 +225,17 @@ def collect_episode(models, info: dict, envs: _Envs, proposer: InstructionPropos
     ep = rollout(env, controller, scene_seed)
     if ep is None:
         return None
-    if not np.allclose(ep["frames"][0][keys.TOKENS], scene_obs[keys.TOKENS], atol=1e-6):
+    if not np.allclose(ep.frames[keys.TOKENS][0].numpy(), scene_obs[keys.TOKENS], atol=1e-6):
         # the task's own sampler rejected this layout (a borderline feasibility test): draw another scene
         raise SceneMismatchError(f"The {proposal.task} env did not reproduce the scene of seed {scene_seed}.")
     h, w = cfg.image_size
     K, T_cam = env.unwrapped.camera_matrices(h, w)
-    td = episode_from_steps(ep["frames"], ep["actions"], ep["rewards"], T_cam)
+    td = episode_from_frames(ep.frames, T_cam)
     meta = make_meta(
-        len(ep["frames"]), bool(ep["info"][keys.SUCCESS]), proposal.instruction, proposal.task, envs.embodiment,
+        ep.steps + 1, ep.success, proposal.instruction, proposal.task, envs.embodiment,
         env.unwrapped.control_dt, K, source=SOURCE, seed=scene_seed, scene=scene,
         task_kwargs=dict(proposal.task_kwargs),
-        proposal=proposal.to_meta(), subgoal=int(ep["info"][keys.SUBGOAL]),
+        proposal=proposal.to_meta(), subgoal=ep.subgoal,
         pre_contact_steps=controller.handover_step if controller.handover_step is not None else controller.steps,
         reached_contact=controller.handover_step is not None, contact_error=controller.contact_error,
         variation=controller.variation,

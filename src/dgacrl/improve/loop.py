@@ -273,7 +273,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
         from dgacrl.eval.policy_module import StepActorModule
 
         env = _env(cfg, info)
-        expert = StepActorModule(make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS))
+        demo_expert = make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS)
+        expert = StepActorModule(demo_expert.act, demo_expert.reset)
         demos, seed = [], base_seed + DEMO_SEEDS
         while len(demos) < p.demos:  # the expert's generator goes on from call to call: one in-process worker
             need = p.demos - len(demos)
