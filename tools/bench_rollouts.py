@@ -3,8 +3,10 @@
 Both play a bundle's policy (``make_policy_module`` / its step-by-step twin ``PolicyActor``) on the same
 evaluation seeds; the episode of a seed is the same on both paths (noise from the episode's seed), so the
 tool also checks that successes and lengths agree seed by seed. Goal: ratio >= 1.7 on 2 cores.
+The seeds run in ``--rounds`` consecutive parts, the two paths in turn (sequential first, then collectors
+first, ...), so a load that comes and goes on a shared machine weighs on both alike.
 
-    python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --guidance 1.5]
+    python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --rounds 1]
 
 ``BUNDLE``: a ``models.pt`` of ``dgacrl improve`` (e.g. ``RUN/final_policy.pt``) or ``dgacrl pretrain``.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 
@@ -36,6 +39,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=1_000_000)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--guidance", type=float, default=None, help="CFG weight (default: the bundle's, else 1)")
     args = ap.parse_args()
 
@@ -55,24 +59,28 @@ def main() -> None:
     iid = info["vocab"].id(gym_env.unwrapped.instruction)
     seeds = list(range(args.seed, args.seed + args.episodes))
 
-    t0 = time.perf_counter()
     actor = PolicyActor(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
-    loop = sequential(gym_env, actor, seeds)
-    t_loop = time.perf_counter() - t0
-
     policy = make_policy_module(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
-    t0 = time.perf_counter()
-    collected = collect_episodes(env, policy, seeds, workers=args.workers, frames=False)
-    t_coll = time.perf_counter() - t0
+    loop, collected, t_loop, t_coll = [], [], 0.0, 0.0
+    for r in range(args.rounds):
+        part = seeds[r * len(seeds) // args.rounds:(r + 1) * len(seeds) // args.rounds]
+        for path in (("loop", "coll") if r % 2 == 0 else ("coll", "loop")):
+            t0 = time.perf_counter()
+            if path == "loop":
+                loop += sequential(gym_env, actor, part)
+                t_loop += time.perf_counter() - t0
+            else:
+                collected += collect_episodes(env, policy, part, workers=args.workers, frames=False)
+                t_coll += time.perf_counter() - t0
 
     same = [(e.success, e.steps) == ref for e, ref in zip(collected, loop, strict=True)]
     steps = sum(n for _, n in loop)
     result = {"task": args.task, "robot": args.robot, "episodes": args.episodes, "first_seed": args.seed,
-              "guidance": guidance, "workers": args.workers, "steps": steps,
+              "guidance": guidance, "workers": args.workers, "rounds": args.rounds, "steps": steps,
               "sequential_s": round(t_loop, 1), "collectors_s": round(t_coll, 1), "ratio": round(t_loop / t_coll, 2),
               "successes_sequential": sum(s for s, _ in loop), "successes_collectors": sum(e.success for e in collected),
               "same_per_seed": all(same), "differing_seeds": [s for s, ok in zip(seeds, same) if not ok],
-              "steps_per_worker": [sum(n for _, n in loop[w::args.workers]) for w in range(args.workers)]}
+              "load_average": [round(x, 2) for x in os.getloadavg()]}
     print(json.dumps(result, indent=1))
 
 

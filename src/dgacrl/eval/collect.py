@@ -29,8 +29,8 @@ from dgacrl import keys
 from dgacrl.cores import CoreBudget, core_budget
 from dgacrl.envs.torchrl_env import SPARE_SEED, make_torchrl_env
 
-#: env steps each worker runs per collector batch (small: the last batch runs past the last episode)
-STEPS_PER_BATCH = 32
+#: env steps a worker runs per batch it sends (small: a worker finishes its batch in flight before it stops)
+STEPS_PER_BATCH = 8
 #: how worker processes start: fork inherits the imported modules and the policy (a worker is up in well under
 #: a second; spawn re-imports torch, torchrl and MuJoCo, ~15 s on a busy 2-core machine)
 START_METHOD = "fork" if sys.platform == "linux" else "spawn"
