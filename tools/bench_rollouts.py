@@ -31,6 +31,12 @@ def sequential(env, actor, seeds: list[int]) -> list[tuple[bool, int]]:
     return out
 
 
+def _cpu(a, b) -> float:
+    """CPU seconds (user + system) of this process and its finished children between ``os.times()`` a and b."""
+    return (b.user - a.user) + (b.system - a.system) + (b.children_user - a.children_user) + \
+        (b.children_system - a.children_system)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("bundle")
@@ -61,23 +67,28 @@ def main() -> None:
 
     actor = PolicyActor(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
     policy = make_policy_module(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
-    loop, collected, t_loop, t_coll = [], [], 0.0, 0.0
+    loop, collected, t_loop, t_coll, cpu_loop, cpu_coll = [], [], 0.0, 0.0, 0.0, 0.0
     for r in range(args.rounds):
         part = seeds[r * len(seeds) // args.rounds:(r + 1) * len(seeds) // args.rounds]
         for path in (("loop", "coll") if r % 2 == 0 else ("coll", "loop")):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), os.times()
             if path == "loop":
                 loop += sequential(gym_env, actor, part)
                 t_loop += time.perf_counter() - t0
+                cpu_loop += _cpu(c0, os.times())
             else:
                 collected += collect_episodes(env, policy, part, workers=args.workers, frames=False)
                 t_coll += time.perf_counter() - t0
+                cpu_coll += _cpu(c0, os.times())
 
     same = [(e.success, e.steps) == ref for e, ref in zip(collected, loop, strict=True)]
     steps = sum(n for _, n in loop)
     result = {"task": args.task, "robot": args.robot, "episodes": args.episodes, "first_seed": args.seed,
               "guidance": guidance, "workers": args.workers, "rounds": args.rounds, "steps": steps,
               "sequential_s": round(t_loop, 1), "collectors_s": round(t_coll, 1), "ratio": round(t_loop / t_coll, 2),
+              # CPU seconds this process and its workers used: on a machine other jobs share, wall time shows
+              # the cores we got, CPU time what the work cost
+              "sequential_cpu_s": round(cpu_loop, 1), "collectors_cpu_s": round(cpu_coll, 1),
               "successes_sequential": sum(s for s, _ in loop), "successes_collectors": sum(e.success for e in collected),
               "same_per_seed": all(same), "differing_seeds": [s for s, ok in zip(seeds, same) if not ok],
               "load_average": [round(x, 2) for x in os.getloadavg()]}
