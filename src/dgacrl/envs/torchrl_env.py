@@ -8,6 +8,7 @@ reads to restart its history and chunk.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable
 
 import gymnasium as gym
@@ -19,6 +20,8 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from dgacrl import keys
 
+#: seconds a spare episode's step sleeps (a worker whose seeds ran out idles instead of competing for the cores)
+SPARE_IDLE_S = 0.005
 #: ``episode_seed`` of an episode run after the scheduled seeds ran out (a collector's spare episode; any
 #: negative seed is a spare: collectors give worker w the spare seed -1 - w)
 SPARE_SEED = -1
@@ -27,7 +30,8 @@ SPARE_SEED = -1
 class EpisodeSeeds:
     """Resets episode k from its own seed: ``seeds[k]``, or (``seeds`` None) the k-th draw of
     ``default_rng(seed)``; after a finite ``seeds`` runs out, episodes are spares (``spare`` < 0, reset from
-    the env's own generator) that collectors run on while other workers finish. ``reset(seed=s)`` still
+    the env's last observation: each step ends the spare episode after ``SPARE_IDLE_S``, without physics) that
+    collectors run on while other workers finish. ``reset(seed=s)`` still
     resets from ``s``. ``info["episode_seed"]`` holds the episode's seed at every step. Wraps a gymnasium env
     or anything with its ``reset`` / ``step`` / ``unwrapped`` (e.g. ``improve.adaptation.InteractionEpisode``)."""
 
@@ -38,6 +42,7 @@ class EpisodeSeeds:
         self._seeds = None if seeds is None else iter([int(s) for s in seeds])
         self._rng = np.random.default_rng(seed)
         self.spare = self.episode_seed = int(spare)
+        self._last: tuple[dict, dict] | None = None  # the last (observation, info), what a spare idles on
 
     @property
     def unwrapped(self):
@@ -62,12 +67,24 @@ class EpisodeSeeds:
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self.episode_seed = self._next_seed() if seed is None else int(seed)
+        if self.episode_seed < 0 and self._last is not None:  # a spare: idle on the last observation
+            return self._last[0], self._spare_info()
         obs, info = self.env.reset(seed=None if self.episode_seed < 0 else self.episode_seed, options=options)
+        self._last = (obs, info)
         return obs, {**info, keys.EPISODE_SEED: np.int64(self.episode_seed)}
 
     def step(self, action):
+        if self.episode_seed < 0 and self._last is not None:
+            time.sleep(SPARE_IDLE_S)  # leave the cores to the workers that still run seeds
+            return self._last[0], 0.0, False, True, self._spare_info()
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self._last = (obs, info)
         return obs, reward, terminated, truncated, {**info, keys.EPISODE_SEED: np.int64(self.episode_seed)}
+
+    def _spare_info(self) -> dict:
+        return {**self._last[1], keys.SUCCESS: np.bool_(False), keys.SUBGOAL: np.int64(0),
+                keys.INVALID: np.bool_(False), keys.CLIPPED: np.bool_(False),
+                keys.EPISODE_SEED: np.int64(self.episode_seed)}
 
     def close(self) -> None:
         self.env.close()

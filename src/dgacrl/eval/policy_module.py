@@ -128,13 +128,17 @@ class ChunkSampler(TensorDictModuleBase):
         ctx_in = TensorDict({h: flat.get(h) for _, h in HISTORY_KEYS}, batch_size=[n])
         ctx_in[keys.INSTRUCTION_ID] = torch.full((n,), self.instruction_id, dtype=torch.long)
         ctx_in[keys.INDICATOR] = torch.full((n,), self.indicator, dtype=torch.long)
-        seeds = flat.get(keys.EPISODE_SEED).reshape(n).tolist()
-        chunks = (flat.get(keys.POLICY_STEP).reshape(n) // self.execute).tolist()
-        noise = torch.cat([self.noise(int(s), int(k)) for s, k in zip(seeds, chunks)]) if n else \
-            torch.zeros(0, *self.noise.shape[1:])
-        ctx = self.policy.encode(ctx_in)
-        ctx_uncond = self.policy.encode(ctx_in, indicator=2) if self.guidance != 1.0 else None
-        chunk = self.policy.sample(ctx, noise=noise, steps=self.steps, guidance=self.guidance, ctx_uncond=ctx_uncond)
+        seed_t = flat.get(keys.EPISODE_SEED).reshape(n)
+        real = (seed_t >= 0).nonzero().reshape(-1)  # a spare episode (seed < 0, never kept) holds the wrist
+        chunk = flat.get(keys.HIST_WRIST)[:, -1:].expand(n, self.policy.horizon, ACTION_DIM).clone()
+        if len(real):
+            ks = (flat.get(keys.POLICY_STEP).reshape(n) // self.execute)[real].tolist()
+            noise = torch.cat([self.noise(int(s), int(k)) for s, k in zip(seed_t[real].tolist(), ks)])
+            sub = ctx_in[real]
+            ctx = self.policy.encode(sub)
+            ctx_uncond = self.policy.encode(sub, indicator=2) if self.guidance != 1.0 else None
+            chunk[real] = self.policy.sample(ctx, noise=noise, steps=self.steps, guidance=self.guidance,
+                                             ctx_uncond=ctx_uncond).to(chunk.dtype)
         td.set(keys.ACTION_CHUNK, chunk.reshape(*td.batch_size, *chunk.shape[1:]))
         return td
 
