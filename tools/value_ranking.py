@@ -115,6 +115,29 @@ def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.nda
              {**figures(scored("predicted", "reached"), scored("reached", "predicted"), success)})]
 
 
+def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -> list:
+    """The ``--wrist-variants`` rows: V of f's predicted states with the wrist's pose from the chunk
+    (``predicted_wrist(pose="command")``, needs the dump's chunks) and with the really reached wrist."""
+    from dgacrl.geometry import CLOSURE, HAND_DIM
+
+    if "chunks" not in records[0]:
+        raise SystemExit("--wrist-variants needs a dump with the candidates' chunks (re-run dgacrl probe ... dump=FILE).")
+
+    def with_wrist(fn):
+        return [{**r, "predicted": {**r["predicted"], keys.WRIST: fn(r)}} for r in records]
+
+    def command(r):
+        w = r["chunks"][:, max(r["chunks"].shape[1] - 2, 0)].clone()
+        w[:, [CLOSURE, HAND_DIM + CLOSURE]] = r["predicted"][keys.WRIST][:, [CLOSURE, HAND_DIM + CLOSURE]]
+        return w
+
+    real = score(value, records, "reached")
+    return [("iteration's V on f's objects, wrist pose from a_{t+H-2} + f's closure",
+             figures(real, score(value, with_wrist(command), "predicted"), success)),
+            ("iteration's V on f's objects, the real wrist",
+             figures(real, score(value, with_wrist(lambda r: r["reached"][keys.WRIST]), "predicted"), success))]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run")
@@ -129,6 +152,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="ValueConfig overrides, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--feature-baseline", action="store_true", help="also the hand-relative feature MLP")
+    ap.add_argument("--wrist-variants", action="store_true",
+                    help="also the iteration's V on f's predicted objects with other wrists (the command's pose "
+                         "with f's closure, dgac.wrist_pose=command; the real wrist)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -160,6 +186,8 @@ def main(argv=None) -> int:
         for kv in group.split(","):
             k, v = kv.split("=", 1)
             overrides[k] = yaml.safe_load(v)  # true / 1 / 0.5 / null as YAML reads them
+    if args.wrist_variants:
+        rows += wrist_variants(models["value"], records, success)
     if args.feature_baseline:
         rows += feature_baseline(train, records, success, args.seed)
     tcfg = _trainer_cfg(cfg)
