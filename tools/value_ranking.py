@@ -138,6 +138,27 @@ def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -
              figures(real, score(value, with_wrist(lambda r: r["reached"][keys.WRIST]), "predicted"), success))]
 
 
+def train_value(init_models, models, train, overrides: dict, steps: int, td: float, tcfg, seed: int) -> nn.Module:
+    """A copy of the initial V (with ``overrides`` applied; weights kept where shapes agree) fine-tuned ``steps``
+    on ``train`` (MSE + ``td`` x TD), seeded by ``seed``."""
+    from dgacrl.train.fit import fit
+
+    value = copy.deepcopy(init_models["value"])
+    if overrides:
+        fresh = type(value)(replace(value.cfg, **overrides))
+        state = {k: v for k, v in value.state_dict().items()
+                 if k in fresh.state_dict() and fresh.state_dict()[k].shape == v.shape}
+        fresh.load_state_dict(state, strict=False)
+        value = fresh
+        idx = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed))[:2048]
+        value.fit_relative(train.__getitems__(idx))
+    trio = nn.ModuleDict({"policy": models["policy"], "dynamics": models["dynamics"], "value": value})
+    with tempfile.TemporaryDirectory() as tmp:
+        fit(trio, train, LossWeights(policy=0.0, dynamics=0.0, value=1.0, td=td), steps, tmp, tcfg, seed=seed,
+            resume=False)
+    return value
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run")
@@ -151,6 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--adaptation", default=None, help="also train on these robot episodes (a directory)")
     ap.add_argument("--set", action="append", default=[], help="ValueConfig overrides, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ensemble", type=int, default=1,
+                    help="train this many value models (seeds seed, seed+1, ...) per budget and average their scores")
     ap.add_argument("--feature-baseline", action="store_true", help="also the hand-relative feature MLP")
     ap.add_argument("--wrist-variants", action="store_true",
                     help="also the iteration's V on f's predicted objects with other wrists (the command's pose "
@@ -165,7 +188,6 @@ def main(argv=None) -> int:
                                               np.stack([r["v_of_f"].numpy() for r in records]), success))]
 
     from dgacrl.improve.loop import _trainer_cfg
-    from dgacrl.train.fit import fit
 
     run = Path(args.run)
     cfg, models, info, _, succ, fail = load_iteration(run, args.iteration)
@@ -193,21 +215,14 @@ def main(argv=None) -> int:
     tcfg = _trainer_cfg(cfg)
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()
-        value = copy.deepcopy(init_models["value"])
-        if overrides:
-            fresh = type(value)(replace(value.cfg, **overrides))
-            state = {k: v for k, v in value.state_dict().items()
-                     if k in fresh.state_dict() and fresh.state_dict()[k].shape == v.shape}
-            fresh.load_state_dict(state, strict=False)
-            value = fresh
-            idx = torch.randperm(len(train), generator=torch.Generator().manual_seed(args.seed))[:2048]
-            value.fit_relative(train.__getitems__(idx))
-        trio = nn.ModuleDict({"policy": models["policy"], "dynamics": models["dynamics"], "value": value})
-        with tempfile.TemporaryDirectory() as tmp:
-            fit(trio, train, LossWeights(policy=0.0, dynamics=0.0, value=1.0, td=args.td), steps, tmp, tcfg,
-                seed=args.seed, resume=False)
-        fig = figures(score(value, records, "reached"), score(value, records, "predicted"), success)
-        rows.append((f"{steps} steps, td {args.td:g}" + (f", {overrides}" if overrides else ""), fig))
+        real, pred = [], []
+        for seed in range(args.seed, args.seed + args.ensemble):
+            value = train_value(init_models, models, train, overrides, steps, args.td, tcfg, seed)
+            real.append(score(value, records, "reached"))
+            pred.append(score(value, records, "predicted"))
+        fig = figures(np.mean(real, 0), np.mean(pred, 0), success)
+        rows.append((f"{steps} steps, td {args.td:g}" + (f", {overrides}" if overrides else "")
+                     + (f", mean of {args.ensemble} seeds" if args.ensemble > 1 else ""), fig))
         print(f"  {rows[-1][0]}: pair V(real) {100 * fig['pair_v_real']:.1f}%, V(f) {100 * fig['pair_v_f']:.1f}%, "
               f"AUC {fig['auc_v_real']:.3f}; {time.perf_counter() - t0:.0f} s", flush=True)
 
