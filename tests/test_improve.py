@@ -182,3 +182,22 @@ def test_run_identity_takes_new_profile_settings_at_their_defaults(tmp_path):
     Stages(tmp_path, {**config, "value_folds": 1, "dgac_reference_frame": "absolute"})
     with pytest.raises(ValueError, match="dgac_reference_frame='absolute'"):
         Stages(tmp_path, config)
+
+
+def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
+    """tools/value_ranking.py end to end: a tiny DGAC run, its probe dump, value models re-trained and scored."""
+    import tools.value_ranking as value_ranking
+
+    out = tmp_path / "run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    dump = tmp_path / "dump.pt"
+    main(["probe", f"run={out}", "iteration=1", "states=1", "candidates=3", "per_episode=1", "workers=1",
+          f"out={tmp_path / 'probe.json'}", f"dump={dump}", f"hydra.run.dir={tmp_path}/hp"])
+    capsys.readouterr()
+    assert value_ranking.main([str(out), "--iteration", "1", "--dump", str(dump), "--steps", "2", "--ensemble", "2",
+                               "--feature-baseline", "--wrist-variants",
+                               "--set", "relative_effector=false,point_frames=null"]) == 0
+    text = capsys.readouterr().out
+    for row in ("| dump (the probe's V) |", "| init (bc), no fine-tuning |", "| feature MLP", "the real wrist |",
+                "| 2 steps, td 10, {'relative_effector': False, 'point_frames': None}, mean of 2 seeds |"):
+        assert row in text, row
