@@ -44,7 +44,9 @@ from torch import nn
 from dgacrl import keys
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
+from dgacrl.dgac.candidates import predicted_wrist
 from dgacrl.eval.probe import load_dump, load_iteration, pair_accuracy
+from dgacrl.models.dynamics import object_anchors
 from dgacrl.train.bundle import load_bundle
 from dgacrl.train.module import LossWeights
 
@@ -80,9 +82,7 @@ def figures(v_real: np.ndarray, v_f: np.ndarray, success: np.ndarray) -> dict:
 def hand_relative_features(tokens, points, wrist, g: int = 4):
     """``z [..., Lz, D], P [..., Lp, H', 3], s [..., 20] -> [..., F]``: both hands' positions minus every token
     position and point-group centroid (current frame), and the closures."""
-    p_t = points[..., -1, :]
-    groups = p_t.reshape(*p_t.shape[:-2], -1, g, 3).mean(-2)
-    anchors = torch.cat([tokens[..., :3], groups], dim=-2)  # [..., L, 3]
+    anchors = torch.cat(object_anchors(tokens, points, g), dim=-2)  # [..., L, 3]
     hands = torch.stack([wrist[..., 0:3], wrist[..., 10:13]], dim=-2)  # [..., 2, 3]
     rel = hands[..., None, :, :] - anchors[..., :, None, :]  # [..., L, 2, 3]
     return torch.cat([rel.flatten(-3), wrist[..., [9, 19]]], dim=-1)
@@ -118,18 +118,15 @@ def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.nda
 def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -> list:
     """The ``--wrist-variants`` rows: V of f's predicted states with the wrist's pose from the chunk
     (``predicted_wrist(pose="command")``, needs the dump's chunks) and with the really reached wrist."""
-    from dgacrl.geometry import CLOSURE, HAND_DIM
-
     if "chunks" not in records[0]:
         raise SystemExit("--wrist-variants needs a dump with the candidates' chunks (re-run dgacrl probe ... dump=FILE).")
 
     def with_wrist(fn):
         return [{**r, "predicted": {**r["predicted"], keys.WRIST: fn(r)}} for r in records]
 
-    def command(r):
-        w = r["chunks"][:, max(r["chunks"].shape[1] - 2, 0)].clone()
-        w[:, [CLOSURE, HAND_DIM + CLOSURE]] = r["predicted"][keys.WRIST][:, [CLOSURE, HAND_DIM + CLOSURE]]
-        return w
+    def command(r):  # DGAC's own predicted_wrist(pose="command") on the dumped prediction
+        state = {keys.TOKENS: r["reached"][keys.TOKENS][:1]}
+        return predicted_wrist(state, r["predicted"][keys.TOKENS][None], r["chunks"][None], "command")[0]
 
     real = score(value, records, "reached")
     return [("iteration's V on f's objects, wrist pose from a_{t+H-2} + f's closure",

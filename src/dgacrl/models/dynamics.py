@@ -71,6 +71,13 @@ def relative_action_features(action_chunk: Tensor, anchors: Tensor) -> Tensor:
     return torch.cat([rel, closure], dim=-1).flatten(2)
 
 
+def object_anchors(tokens: Tensor, points: Tensor, g: int) -> tuple[Tensor, Tensor]:
+    """Where each object is at t: ``z [..., Lz, D], P [..., Lp, H', 3]`` -> token positions ``[..., Lz, 3]`` and
+    the centroids of the ``g``-point groups of the current frame ``[..., Lp / g, 3]``."""
+    p_t = points[..., -1, :]
+    return tokens[..., :3], p_t.reshape(*p_t.shape[:-2], -1, g, 3).mean(-2)
+
+
 def masked_mse(x_hat: Tensor, x: Tensor, mask: Tensor) -> Tensor:
     """``[B, L, ...] x2, mask [B, L] -> [B]``: mean squared error over the valid tokens of each sample."""
     sq = (x_hat - x).square().flatten(2).mean(-1)  # [B, L]
@@ -142,8 +149,7 @@ class CDiTDynamics(nn.Module):
     # --- conditioning --------------------------------------------------------------------------------
     def anchors(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Where each future token's object is at t: ``z`` tokens ``[B, Lz, 3]``, point groups ``[B, Np, 3]``."""
-        P_t = td[keys.POINTS][:, :, -1, :]
-        return td[keys.TOKENS][..., :3], P_t.reshape(P_t.shape[0], self.Np, self.g, 3).mean(2)
+        return object_anchors(td[keys.TOKENS], td[keys.POINTS], self.g)
 
     def relative_features(self, td: TensorDictBase, action_chunk: Tensor) -> tuple[Tensor, Tensor]:
         """Object-relative action features of ``action_chunk [B, H, 20]`` (unnormalized): ``[B, Lz, H*8]``

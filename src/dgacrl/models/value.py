@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from dgacrl import keys
 from dgacrl.models.config import ValueConfig
-from dgacrl.models.dynamics import RELATIVE_FEATURES, relative_action_features
+from dgacrl.models.dynamics import RELATIVE_FEATURES, object_anchors, relative_action_features
 from dgacrl.models.language import LanguageEmbedding
 from dgacrl.models.layers import MLP, LearnedPositions, Normalizer, TransformerBlock, init_linear
 from dgacrl.models.state import StateTokenizer
@@ -81,9 +81,7 @@ class ValueModel(nn.Module):
     def relative_features(self, tokens: Tensor, points: Tensor, wrist: Tensor) -> Tensor:
         """``z [B, Lz, D], P [B, Lp, H', 3], s [B, 20] -> [B, Lz + Np, 8]``: each hand's position relative to
         every object token (its position) and point group (centroid at t), and its closure."""
-        g = self.cfg.points_per_token
-        p_t = points[:, :, -1, :]
-        anchors = torch.cat([tokens[..., :3], p_t.reshape(p_t.shape[0], -1, g, 3).mean(2)], dim=1)
+        anchors = torch.cat(object_anchors(tokens, points, self.cfg.points_per_token), dim=1)
         return relative_action_features(wrist[:, None], anchors)
 
     def predict_from(
