@@ -437,9 +437,59 @@ def test_extraction_labels_typed_result_and_stats():
     assert awr.indicator is None and awr.weight.shape == (33,) and awr.stats.label == "per_step_cost"
 
 
+def test_outcome_label_is_what_happened():
+    """cfgrl.label=outcome: I = 1 on every window of a successful episode (demo or rollout) and on the repaired
+    windows DGAC predicts a gain for; I = 0 on the failed episode's real windows and on a repair predicted to lose."""
+    from dgacrl.improve.iteration import extraction_labels
+    from dgacrl.improve.methods import get_method
+
+    ds = _ds([_exact_value_episode(11, True, 0, source="demo"), _exact_value_episode(11, True, 1),
+              _exact_value_episode(11, False, 2)], chunk=4)
+    relabels = {"index": torch.tensor([22, 25, 27]), "repaired": torch.tensor([True, True, False]),
+                "value_gain": torch.tensor([0.6, -0.2, 9.0])}
+    out = extraction_labels(_improve_cfg("outcome"), get_method("dgac"), {"value": StubValue()}, ds, relabels)
+    expect = torch.zeros(33, dtype=torch.long)
+    expect[:22] = 1
+    expect[22] = 1  # repaired, predicted gain +0.6; 25 (gain -0.2) and 27 (not repaired) stay 0
+    assert torch.equal(out.indicator, expect) and out.epsilon is None and out.epsilon_rows is None
+    assert out.stats.demo_positive == 1.0 and out.stats.positive_from_fail == 0.0
+
+
+def test_extraction_batches_mix_demos_and_repairs_at_fixed_fractions():
+    """demo_fraction / repair_fraction: the sampled batches hold the demo and repaired windows at those shares,
+    whatever their number; None keeps the paper's uniform sampling."""
+    from dataclasses import replace
+
+    from dgacrl.config import ImproveConfig
+    from dgacrl.data.datamodule import WindowDataModule
+    from dgacrl.data.windows import LabeledWindows
+    from dgacrl.improve.policy_update import extraction_sampling, mixture_weights
+
+    ds = _ds([_exact_value_episode(11, True, 0, source="demo"), _exact_value_episode(11, True, 1),
+              _exact_value_episode(11, False, 2), _exact_value_episode(11, False, 3)], chunk=4)
+    repaired = torch.zeros(44, dtype=torch.bool)
+    repaired[[22, 30]] = True
+    cfg = ImproveConfig(out="unused")
+    assert extraction_sampling(cfg, ds, repaired) is None
+    w = extraction_sampling(replace(cfg, demo_fraction=0.5, repair_fraction=0.2), ds, repaired)
+    assert float(w[:11].sum()) == pytest.approx(0.5) and float(w[repaired].sum()) == pytest.approx(0.2)
+    assert float(w.sum()) == pytest.approx(1.0) and torch.all(w[11:22] == w[11])
+    train = LabeledWindows(ds, torch.arange(44), sampling_weight=w)
+    sampler = WindowDataModule(train, batch_size=8, seed=0).train_dataloader().sampler
+    it = iter(sampler)
+    idx = torch.tensor([next(it) for _ in range(20000)])
+    assert float((idx < 11).float().mean()) == pytest.approx(0.5, abs=0.02)
+    assert float(repaired[idx].float().mean()) == pytest.approx(0.2, abs=0.02)
+    assert mixture_weights({"demo": torch.zeros(4, dtype=torch.bool)}, {"demo": 0.5}) is None  # empty group
+    with pytest.raises(ValueError, match="demo_fraction must be in"):
+        replace(cfg, demo_fraction=1.5).validate()
+    with pytest.raises(ValueError, match="must be < 1"):
+        replace(cfg, demo_fraction=0.6, repair_fraction=0.5).validate()
+
+
 def test_label_config_is_validated_before_any_work():
     assert _improve_cfg().cfgrl.label == "paper" and _improve_cfg().cfgrl.bc_uncond
-    assert set(LABELS) == {"paper", "per_step_cost", "subgoal", "time_to_go"}
+    assert set(LABELS) == {"paper", "per_step_cost", "subgoal", "time_to_go", "outcome"}
     with pytest.raises(ValueError, match="Unknown cfgrl.label='recap'; choose one of paper, per_step_cost"):
         _improve_cfg("recap").validate()
     with pytest.raises(ValueError, match="cfgrl.bin_steps must be >= 1"):

@@ -1,6 +1,7 @@
 """The self-improvement pipeline end to end on tiny settings: methods, artifacts, resume, eval, table."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -48,8 +49,13 @@ def test_dgac_run_writes_results_report_and_resumes(pretrained, tmp_path):
     assert iter1["value_crossfit"]["folds"] == 2  # the cross-fitted V (value_folds=2, the default)
     assert "| final |" in (out / "report.md").read_text()
     # a finished run resumes instantly with the same results; another configuration is refused
-    again = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0", "profile.probe_states=2")
+    again = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0", "profile.probe_states=2",
+                     "workers=1")  # a setting that does not change results
     assert again["final"] == res["final"] and again["stages"] == res["stages"]
+    assert again["seconds"]["invocations"] == 2 and again["seconds"]["total"] > res["seconds"]["total"]
+    # settings that change results are refused on resume, with the difference shown
+    with pytest.raises(SystemExit, match="dgac.delta_s=0.0 \\(the run\\) vs 0.3 \\(now\\).*eval_seed="):
+        _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "profile.probe_states=2", "eval_seed=1000100")
     with pytest.raises(SystemExit, match="holds a run with other settings \\(method='dgac'\\)"):
         _improve(pretrained, out, "awr", "profile.probe_states=2")
 
@@ -184,6 +190,33 @@ def test_run_identity_takes_new_profile_settings_at_their_defaults(tmp_path):
         Stages(tmp_path, config)
 
 
+def test_stage_bundles_are_stored_relative_to_the_run(tmp_path):
+    """stages.json names a stage's bundle relative to the run: a moved run finds its own models; an old run's
+    absolute path is mapped onto the copy's own STAGE/FILE, and one with nothing of its own is refused."""
+    import shutil
+
+    from dgacrl.improve.loop import Stages
+
+    config = {"task": "box", "robot": "franka", "method": "dgac", "seed": 0, "profile": None, "model": None}
+    run = tmp_path / "run"
+    (run / "bc").mkdir(parents=True)
+    (run / "bc" / "models.pt").write_bytes(b"x")
+    Stages(run, config).finish("bc", {"success_rate": 0.5, "bundle": str(run / "bc" / "models.pt")})
+    assert json.loads((run / "stages.json").read_text())["done"]["bc"]["bundle"] == "bc/models.pt"
+    moved = tmp_path / "moved"
+    shutil.move(run, moved)
+    assert Path(Stages(moved, config).done("bc")["bundle"]) == moved / "bc" / "models.pt"
+    # a run written with absolute paths, then copied: the copy's own bc/models.pt, never the original's
+    state = json.loads((moved / "stages.json").read_text())
+    state["done"]["bc"]["bundle"] = "/somewhere/else/bc/models.pt"
+    state["done"]["iter1"] = {"bundle": "/somewhere/else/iter1/models.pt"}
+    (moved / "stages.json").write_text(json.dumps(state))
+    stages = Stages(moved, config)
+    assert Path(stages.done("bc")["bundle"]) == moved / "bc" / "models.pt"
+    with pytest.raises(FileNotFoundError, match="moved or copied"):
+        stages.done("iter1")
+
+
 def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
     """tools/value_ranking.py end to end: a tiny DGAC run, its probe dump, value models re-trained and scored."""
     import tools.value_ranking as value_ranking
@@ -201,3 +234,30 @@ def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
     for row in ("| dump (the probe's V) |", "| init (bc), no fine-tuning |", "| feature MLP", "the real wrist |",
                 "| 2 steps, td 10, {'relative_effector': False, 'point_frames': None}, mean of 2 seeds |"):
         assert row in text, row
+
+
+def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, capsys):
+    """tools/extraction_study.py end to end on a tiny policy_init=previous run: the start policy, the demo-only
+    control and a CFGRL label are re-extracted, DGAC redone with another gate, all evaluated on tuning seeds;
+    the run's own labels and store stay as they were."""
+    import tools.extraction_study as study
+    from dgacrl.seeds import TUNE_SEED_BASE
+
+    out = tmp_path / "run"
+    _improve(pretrained, out, "dgac", "policy_init=previous")
+    labels = (out / "iter1" / "labels.pt").read_bytes()
+    table = tmp_path / "study.json"
+    capsys.readouterr()
+    assert study.main([str(out), "--iteration", "1", "--variants", "start,bc_demos,outcome", "--episodes", "2",
+                       "--steps", "2", "--guidance", "1.0,1.5", "--demo-fraction", "0.5", "--set", "dgac.delta_s=0",
+                       "--set", "dgac.delta_v=2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert [(r["variant"], r["guidance"]) for r in res["rows"]] == [("start", 1.0), ("bc_demos", 1.0),
+                                                                   ("outcome", 1.0), ("outcome", 1.5)]
+    assert all(r["episodes"] == 2 and 0 <= r["successes"] <= 2 for r in res["rows"])
+    assert res["first_seed"] == TUNE_SEED_BASE and res["repair"]["failed_states"] >= res["repair"]["recoverable"]
+    assert res["dgac_overrides"] == ["dgac.delta_s=0", "dgac.delta_v=2"]
+    assert (out / "iter1" / "labels.pt").read_bytes() == labels
+    assert "| outcome | 1.5 |" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="unknown variant"):
+        study.parse_variants("start,oracle")

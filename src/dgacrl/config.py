@@ -365,7 +365,7 @@ class DGACSchema:
 class CFGRLSchema:
     percentile: float = 70.0
     p_uncond: float = 0.1
-    #: which windows get I = 1 (improve.advantage.LABELS): paper | per_step_cost | subgoal | time_to_go
+    #: which windows get I = 1 (improve.advantage.LABELS): paper | per_step_cost | subgoal | time_to_go | outcome
     label: str = "paper"
     bin_steps: int = 10  # width of the time-to-go bins of label=time_to_go (steps)
     #: BC trains the null branch too (indicator dropout p_uncond), so CFG's unconditional branch is BC's
@@ -413,6 +413,11 @@ class ImproveConfig:
     #: episodes, gates, scores and labels fold k; 1 = the paper's in-sample V (fine-tuned on everything)
     value_folds: int = 2
     execute: Any = None
+    #: share of every extraction batch drawn from the expert demos' windows (None: the paper's uniform sampling
+    #: over the extraction set, in which the loop's own rollouts dilute the demos) and from DGAC's repaired
+    #: windows (None: uniform); improve/policy_update.mixture_weights, docs/deviations.md
+    demo_fraction: Any = None
+    repair_fraction: Any = None
     threads: int = 1
     #: rollout / evaluation worker processes (one torch thread each); None: the usable cores (dgacrl/cores.py)
     workers: Any = None
@@ -469,6 +474,13 @@ class ImproveConfig:
                              f"{EVAL_SEED_BASE}.")
         if self.guidance < 0:
             raise ValueError(f"guidance must be >= 0, got {self.guidance}.")
+        for name in ("demo_fraction", "repair_fraction"):
+            f = getattr(self, name)
+            if f is not None and (isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f < 1):
+                raise ValueError(f"{name} must be in (0, 1) or null (uniform sampling), got {name}={f!r}.")
+        if (self.demo_fraction or 0) + (self.repair_fraction or 0) >= 1:
+            raise ValueError(f"demo_fraction + repair_fraction must be < 1, got {self.demo_fraction} + "
+                             f"{self.repair_fraction}.")
         if self.execute is not None:
             from dgacrl.train.factory import models_config
 

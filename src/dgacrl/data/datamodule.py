@@ -17,9 +17,22 @@ def _identity(batch):
     return batch
 
 
+class EndlessWeightedSampler(torch.utils.data.Sampler):
+    """Indices drawn with replacement in proportion to ``weights [N]``, without end, a block of ``block`` at a
+    time (torch's ``WeightedRandomSampler`` would draw all its ``num_samples`` at once)."""
+
+    def __init__(self, weights: torch.Tensor, generator: torch.Generator, block: int = 4096):
+        self.weights, self.generator, self.block = weights.double(), generator, block
+
+    def __iter__(self):
+        while True:
+            yield from torch.multinomial(self.weights, self.block, replacement=True, generator=self.generator).tolist()
+
+
 class WindowDataModule(L.LightningDataModule):
     """Batches of any window dataset with ``__getitems__`` (``EpisodeWindows``, ``LabeledWindows``):
-    endless random sampling with replacement for training (set ``max_steps``), in order for validation."""
+    endless random sampling with replacement for training (set ``max_steps``), in order for validation.
+    A dataset with ``sampling_weight [N]`` (not None) is sampled in proportion to it, else uniformly."""
 
     def __init__(self, train_set, val_set=None, batch_size: int = 32, seed: int = 0):
         super().__init__()
@@ -31,7 +44,11 @@ class WindowDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         g = torch.Generator().manual_seed(self.seed)
-        sampler = torch.utils.data.RandomSampler(self.train_set, replacement=True, num_samples=10**9, generator=g)
+        weight = getattr(self.train_set, "sampling_weight", None)
+        if weight is None:
+            sampler = torch.utils.data.RandomSampler(self.train_set, replacement=True, num_samples=10**9, generator=g)
+        else:
+            sampler = EndlessWeightedSampler(weight, g)
         return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=_identity)
 
     def val_dataloader(self):

@@ -212,14 +212,19 @@ class LabeledWindows(Dataset):
 
     ``indices [N]`` global frame indices of ``base``; optional per-window ``indicator [N]`` (I),
     ``weight [N]`` (AWR) and relabeled ``action_chunk [N, H, 20]`` with a ``relabeled [N]`` mask (DGAC
-    repairs) overwrite what ``base`` would return.
+    repairs) overwrite what ``base`` would return. ``sampling_weight [N]`` (optional, >= 0, not all 0): how often
+    training draws each window (``WindowDataModule``; None: uniformly).
     """
 
     def __init__(self, base: EpisodeWindows, indices: torch.Tensor, indicator: torch.Tensor | None = None,
                  weight: torch.Tensor | None = None, action_chunk: torch.Tensor | None = None,
-                 relabeled: torch.Tensor | None = None):
+                 relabeled: torch.Tensor | None = None, sampling_weight: torch.Tensor | None = None):
         n = len(indices)
-        for name, value in (("indicator", indicator), ("weight", weight), ("relabeled", relabeled)):
+        if sampling_weight is not None and (bool((sampling_weight < 0).any()) or not float(sampling_weight.sum()) > 0):
+            raise ValueError("sampling_weight must be >= 0 and not all 0.")
+        self.sampling_weight = sampling_weight
+        for name, value in (("indicator", indicator), ("weight", weight), ("relabeled", relabeled),
+                            ("sampling_weight", sampling_weight)):
             if value is not None and len(value) != n:
                 raise ValueError(f"{name} has {len(value)} entries for {n} windows.")
         if (action_chunk is None) != (relabeled is None):

@@ -15,7 +15,9 @@ and the bootstrap is dropped when the chunk reaches the terminal frame (``t + H 
 
 Which windows get ``I = 1`` (``cfgrl.label``, ``LABELS``; docs/improvement.md): ``paper`` (the Eq., one global
 eps), ``per_step_cost`` (RECAP's reward, -1/T_max per step, on the time-to-go read off V), ``subgoal`` (eps
-per subgoal of o_t) and ``time_to_go`` (eps per bin of T - t). In the loop every window, real or repaired, is
+per subgoal of o_t), ``time_to_go`` (eps per bin of T - t) and ``outcome`` (no eps: I = 1 on every window of a
+successful episode and on every DGAC-repaired window whose predicted value gain is positive, I = 0 on the real windows of failed episodes; RECAP's rule
+for human interventions applied to demos, successes and repairs). In the loop every window, real or repaired, is
 scored at the dynamics model's horizon ``n = H - 1`` (``extraction_labels``).
 """
 
@@ -36,7 +38,7 @@ from dgacrl.data.windows import EpisodeWindows
 #: RECAP / ours (Appendix "Training Details"): eps is the 70th percentile of the advantages.
 DEFAULT_PERCENTILE = 70.0
 #: the labels of ``cfgrl.label``: how Â and eps are formed (docs/improvement.md "Which windows get I = 1")
-LABELS = ("paper", "per_step_cost", "subgoal", "time_to_go")
+LABELS = ("paper", "per_step_cost", "subgoal", "time_to_go", "outcome")
 
 
 # --- pure math -----------------------------------------------------------------------------------------
@@ -375,7 +377,9 @@ def extraction_set_labels(value: ValueFn, dataset: EpisodeWindows, relabels: dic
     demo = torch.tensor([m.get("source") == "demo" for m in dataset.metas])[ep]
     groups = label_groups(label, terms.time_to_go, subgoal, bin_steps)
     eps = eps_rows = None
-    if groups is None:
+    if label == "outcome":  # what happened, not Â: successes and DGAC's accepted repairs are the improvement
+        ind = ((split == SPLIT_ID["success"]) | ((split == SPLIT_ID["repair"]) & (gain > 0))).long()
+    elif groups is None:
         ind, eps = improvement_indicator(adv, percentile)
     else:
         ind, eps_rows = grouped_indicator(adv, groups, percentile)

@@ -22,7 +22,7 @@ from dgacrl import keys
 from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
 from dgacrl.improve.methods import Method, extraction_steps
-from dgacrl.improve.policy_update import train_policy
+from dgacrl.improve.policy_update import extraction_sampling, train_policy
 from dgacrl.improve.run_setup import log, rollout_env, run_env, task_instruction, trainer_settings
 from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.train.bundle import load_bundle, save_bundle
@@ -71,7 +71,8 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
                          guidance: float = 1.0, crossfit: CrossFitValue | None = None) -> tuple[dict, dict]:
     """DGAC over the failed windows (every ``repair_stride``-th frame), D_succ windows as references.
 
-    Candidates are scored by ``cfg.dgac.scorer`` (``learned``: V(f(o, a)), the method; ``simulator`` /
+    ``store``: the run's experience store, whose D_repair becomes these repairs (None: not stored, for analysis
+    tools). Candidates are scored by ``cfg.dgac.scorer`` (``learned``: V(f(o, a)), the method; ``simulator`` /
     ``rollout``: executed in the simulator from the restored failed state, ``improve/sim_scorer.py``; they
     need the bundle's ``info``, and the rollout continues with the current policy at ``guidance``).
     Returns ``(relabels, stats)`` with ``relabels`` = {"index" [R] global window indices of ``all_set``,
@@ -138,14 +139,14 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     finally:
         if env is not None:
             env.close()
-    # D_repair in the store: the relabeled windows, keyed by store episode id and frame
-    store.clear_repairs(save=False)
-    ids = store_episode_ids(all_set)
-    rep = td.select(keys.ACTION_CHUNK, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX, keys.SIMILARITY,
-                    keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN, keys.ORIGINAL_ACTION).clone()
-    rep[keys.EPISODE] = ids[td[keys.EPISODE]]
-    rep[keys.STEP] = td[keys.STEP]
-    store.add_repairs(rep)
+    if store is not None:  # D_repair in the store: the relabeled windows, keyed by store episode id and frame
+        store.clear_repairs(save=False)
+        ids = store_episode_ids(all_set)
+        rep = td.select(keys.ACTION_CHUNK, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX, keys.SIMILARITY,
+                        keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN, keys.ORIGINAL_ACTION).clone()
+        rep[keys.EPISODE] = ids[td[keys.EPISODE]]
+        rep[keys.STEP] = td[keys.STEP]
+        store.add_repairs(rep)
     stats = transform.stats()
     stats["seconds"] = seconds
     stats["failed_states"] = int(len(failed))
@@ -310,7 +311,8 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
 
     train_set = LabeledWindows(all_set, idx, indicator=subset(labels.get("indicator")),
                                weight=subset(labels.get("weight")), action_chunk=subset(chunk),
-                               relabeled=subset(relabeled))
+                               relabeled=subset(relabeled),
+                               sampling_weight=subset(extraction_sampling(cfg, all_set, relabeled)))
     steps = extraction_steps(cfg.profile)
     log(f"iter{k}: policy extraction ({method.extraction}) on {len(idx)} windows ({method.data}), {steps} steps")
     policy = train_policy(cfg, init, train_set, out / "policy", method.extraction, steps)

@@ -54,9 +54,13 @@ def scorer_identity(cfg: ImproveConfig, method) -> str | None:
 
 
 class Stages:
-    """Completed stages of a run (``out/stages.json``, written atomically): name -> result dict."""
+    """Completed stages of a run (``out/stages.json``, written atomically): name -> result dict.
+
+    A stage's ``bundle`` is stored relative to the run directory, so a moved or copied run resumes against its
+    own models; ``done`` returns it as a path under ``out``."""
 
     def __init__(self, out: Path, config: dict):
+        self.out = Path(out)
         self.path = out / "stages.json"
         self.state = json.loads(self.path.read_text()) if self.path.is_file() else {"config": config, "done": {}}
         old = self.state["config"]
@@ -72,16 +76,94 @@ class Stages:
                         f"{config.get('dgac_scorer') or 'dgac.scorer=learned'}: pass the former to resume it.")
             raise ValueError(f"{out} holds a run with other settings ({', '.join(f'{k}={old.get(k)!r}' for k in diff)})"
                              f"; use a new out= directory or the same configuration to resume it.{hint}")
+        changed = settings_diff(old.get("settings"), config.get("settings"))
+        if changed:
+            raise ValueError(f"{out} was run with other settings, which resuming would silently ignore: "
+                             f"{'; '.join(changed)}. Resume with the run's settings, or use a new out= directory.")
 
     def done(self, name: str) -> dict | None:
-        return self.state["done"].get(name)
+        d = self.state["done"].get(name)
+        if d is not None and d.get("bundle") is not None:
+            d = {**d, "bundle": str(run_path(self.out, d["bundle"]))}
+        return d
 
-    def finish(self, name: str, result: dict) -> dict:
-        self.state["done"][name] = result
+    def add_seconds(self, seconds: dict[str, float]) -> dict[str, float]:
+        """Add one invocation's wall-clock seconds per stage to the run's (a resumed run: the sum over its
+        invocations, ``invocations`` their number); returns the run's totals."""
+        total = self.state.setdefault("seconds", {})
+        for k, v in seconds.items():
+            total[k] = total.get(k, 0.0) + float(v)
+        total["invocations"] = total.get("invocations", 0) + 1
+        self._write()
+        return dict(total)
+
+    def _write(self) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text(json.dumps(self.state, indent=1))
         os.replace(tmp, self.path)
+
+    def finish(self, name: str, result: dict) -> dict:
+        stored = dict(result)
+        if stored.get("bundle") is not None:
+            stored["bundle"] = relative_to_run(self.out, stored["bundle"])
+        self.state["done"][name] = stored
+        self._write()
         return result
+
+
+def run_settings(cfg: ImproveConfig) -> dict:
+    """Every setting besides ``IDENTITY``'s that changes a run's results (``stages.json`` → ``config.settings``):
+    a resume must match them (paths, workers and threads do not change results and are left out)."""
+    return json.loads(json.dumps({"dgac": asdict(cfg.dgac), "cfgrl": asdict(cfg.cfgrl), "awr": asdict(cfg.awr),
+                                  "guidance": cfg.guidance, "execute": cfg.execute, "eval_seed": cfg.eval_seed,
+                                  "policy_init": cfg.policy_init, "demo_fraction": cfg.demo_fraction,
+                                  "repair_fraction": cfg.repair_fraction,
+                                  "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture)},
+                                 default=str))
+
+
+def settings_diff(old: dict | None, new: dict | None, prefix: str = "") -> list[str]:
+    """``["dgac.delta_s: 0.3 (run) vs 0.2 (now)", ...]`` for the settings that differ; nothing for a run made
+    before settings were recorded (``old`` None) or a setting it did not have."""
+    if old is None or new is None:
+        return []
+    out = []
+    for k in sorted(set(old) & set(new)):
+        a, b = old[k], new[k]
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}={a!r} (the run) vs {b!r} (now)")
+    return out
+
+
+def relative_to_run(out: Path, path) -> str:
+    """``path`` as stored in a run's ``stages.json``: relative to the run directory ``out`` (absolute only for
+    a file outside it)."""
+    p, root = Path(path).absolute(), Path(out).absolute()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return str(p)
+
+
+def run_path(out: Path, stored: str) -> Path:
+    """A path of ``stages.json`` -> the file under the run ``out``. Runs made before paths were relative stored
+    them absolute: one that names another directory's ``STAGE/FILE`` (the run was moved or copied) is taken as
+    ``out/STAGE/FILE`` when that exists; anything else outside the run is refused, since resuming against
+    another run's models would corrupt this one silently."""
+    p = Path(stored)
+    if not p.is_absolute():
+        return Path(out) / p
+    root = Path(out).absolute()
+    if p == root or root in p.parents:
+        return p
+    own = root / p.parent.name / p.name
+    if own.is_file():
+        return own
+    raise FileNotFoundError(f"{Path(out) / 'stages.json'} refers to {p}, outside this run, and the run has no "
+                            f"{p.parent.name}/{p.name} of its own: it was moved or copied from another directory "
+                            "without that stage. Remove the stage from stages.json to redo it, or use a new out=.")
 
 
 def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
@@ -251,7 +333,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
               "profile": asdict(cfg.profile), "model": cfg.model, "policy_init": cfg.policy_init,
               "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture),
               "dgac_scorer": scorer_identity(cfg, method), "value_folds": cfg.value_folds,
-              "cfgrl_label": cfg.cfgrl.label, "dgac_reference_frame": cfg.dgac.reference_frame}
+              "cfgrl_label": cfg.cfgrl.label, "dgac_reference_frame": cfg.dgac.reference_frame,
+              "settings": run_settings(cfg)}
     stages = Stages(out, json.loads(json.dumps(config, default=str)))
     p, t_start = cfg.profile, time.perf_counter()
     base_seed = cfg.seed * SEED_STRIDE
@@ -337,13 +420,13 @@ def run_improve(cfg: ImproveConfig) -> dict:
     if not stages.done("final"):
         models, info = load_bundle(current)
         ev = evaluate_policy(cfg, models, info, p.eval_episodes, cfg.eval_seed, guidance, "final eval")
-        stages.finish("final", {**ev, "bundle": str(current), "guidance": guidance})
+        stages.finish("final", {**ev, "bundle": str(current), "guidance": guidance, "first_eval_seed": cfg.eval_seed})
     final = stages.done("final")
     save_bundle(out / "final_policy.pt", *_reload(current), extra={"stage": "final", "guidance": guidance,
                                                                    "method": cfg.method, "seed": cfg.seed})
     store.close()
     results = build_results(cfg, stages, final)
-    results["seconds"] = {**timings, "total": time.perf_counter() - t_start}
+    results["seconds"] = stages.add_seconds({**timings, "total": time.perf_counter() - t_start})
     (out / "results.json").write_text(json.dumps(results, indent=2))
     from dgacrl.eval.report import verdict, write_report
 
@@ -382,7 +465,8 @@ def build_results(cfg: ImproveConfig, stages: Stages, final: dict) -> dict:
                "profile": cfg.profile.name, "policy_init": cfg.policy_init, "eval_episodes": final["episodes"],
                "policy_updates": policy_updates(cfg), "stages": st,
                "final": {"success_rate": final["success_rate"], "ci95": final["ci95"],
-                         "successes": final["successes"], "first_eval_seed": cfg.eval_seed,
+                         "successes": final["successes"],
+                         "first_eval_seed": final.get("first_eval_seed", cfg.eval_seed),  # the seeds it ran on
                          "guidance": final.get("guidance", 1.0)}}
     dg = [stages.done(f"iter{k}").get("dgac") for k in range(1, cfg.profile.iterations + 1)
           if stages.done(f"iter{k}") and stages.done(f"iter{k}").get("dgac")]

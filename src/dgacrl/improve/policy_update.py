@@ -5,11 +5,51 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from dgacrl import keys
 from dgacrl.config import ImproveConfig
 from dgacrl.improve.run_setup import trainer_settings
 from dgacrl.train.bundle import load_bundle
 from dgacrl.train.module import LossWeights
+
+
+def mixture_weights(groups: dict[str, torch.Tensor], fractions: dict[str, float | None]) -> torch.Tensor | None:
+    """Per-window sampling weights ``[N]`` so that group g (a bool mask ``[N]`` of ``groups``; groups disjoint)
+    fills ``fractions[g]`` of every batch, uniformly within it; windows in no fixed group share the rest in
+    proportion to their number. ``None`` fractions are not fixed; all None: None (uniform sampling). An empty
+    group's share goes to the others."""
+    fixed = {g: float(f) for g, f in fractions.items() if f is not None and bool(groups[g].any())}
+    if not fixed:
+        return None
+    n = len(next(iter(groups.values())))
+    rest = torch.ones(n, dtype=torch.bool)
+    for g in fixed:
+        rest &= ~groups[g]
+    total = sum(fixed.values())
+    if total > 1 + 1e-9:
+        raise ValueError(f"the fixed batch fractions {fixed} add up to more than 1.")
+    share = {g: f for g, f in fixed.items()}
+    rest_share = 1.0 - total if bool(rest.any()) else 0.0
+    norm = sum(share.values()) + rest_share
+    w = torch.zeros(n, dtype=torch.float64)
+    for g, f in share.items():
+        w[groups[g]] = f / norm / int(groups[g].sum())
+    if rest_share > 0:
+        w[rest] = rest_share / norm / int(rest.sum())
+    return w
+
+
+def extraction_sampling(cfg: ImproveConfig, dataset, repaired: torch.Tensor | None) -> torch.Tensor | None:
+    """Sampling weights ``[N]`` of the extraction set ``dataset`` (``EpisodeWindows``) for ``cfg.demo_fraction`` /
+    ``cfg.repair_fraction`` (``mixture_weights``); ``repaired [N]`` bool marks DGAC's relabeled windows (None:
+    none). None where both fractions are None (the paper's uniform sampling)."""
+    if cfg.demo_fraction is None and cfg.repair_fraction is None:
+        return None
+    demo = torch.tensor([m.get("source") == "demo" for m in dataset.metas])[dataset.frame_episode]
+    rep = torch.zeros(len(dataset), dtype=torch.bool) if repaired is None else repaired.to(torch.bool)
+    return mixture_weights({"demo": demo & ~rep, "repair": rep},
+                           {"demo": cfg.demo_fraction, "repair": cfg.repair_fraction})
 
 
 def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective: str, steps: int):

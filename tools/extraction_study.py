@@ -1,0 +1,197 @@
+"""What does one iteration's policy extraction make of its data? Re-extract a run's iteration several ways.
+
+The loop's gain is decided by two things: which windows DGAC repairs and which windows the extraction
+treats as "improvement" (I = 1). This tool holds the first fixed (the run's own rollouts, f, V and DGAC
+repairs of iteration k, ``iterK/labels.pt``) and re-trains the policy of that iteration under several
+extractions, each from the policy the iteration started from (``policy_init=previous``; the run's own
+init otherwise), with the run's budget, and evaluates each on **tuning seeds** (``TUNE_SEED_BASE``..,
+disjoint from training and from the evaluation seeds the results tables use):
+
+- ``start``: the policy the iteration started from, not re-trained (the reference);
+- ``bc_demos``: plain BC on the demos alone for the extraction budget (compute-matched control);
+- ``filtered``: plain BC on D_succ, the demos and the successful rollouts (success-filtered BC);
+- ``LABEL`` (one of ``cfgrl.label``'s, e.g. ``paper``, ``per_step_cost``, ``outcome``): the CFGRL extraction on
+  D_succ ∪ D_fail with the run's repairs and that label, evaluated at each ``--guidance``;
+- ``LABEL-norepair``: the same without DGAC's repairs (RECAP's data: the failed windows as rolled out).
+
+``--repair SCORER`` redoes iteration k's DGAC before the extractions, with ``dgac.scorer=SCORER`` (``learned``,
+or the simulation-only ``simulator`` / ``rollout`` ceilings, docs/improvement.md) and the ``--set dgac.*=...``
+overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own store and labels are not touched.
+
+    python tools/extraction_study.py RUN --iteration 1 --variants start,filtered,paper,outcome \
+        --episodes 50 --guidance 1.0,1.5 [--steps 3000] [--repair simulator --set dgac.delta_s=0] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+import yaml
+
+from dgacrl.improve.advantage import LABELS
+
+
+def parse_variants(text: str) -> list[str]:
+    """``"start,filtered,paper"`` -> the list, each checked (``ValueError`` names the valid ones)."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    valid = ("start", "bc_demos", "filtered") + LABELS + tuple(f"{lab}-norepair" for lab in LABELS)
+    bad = [v for v in names if v not in valid]
+    if bad or not names:
+        raise ValueError(f"unknown variant(s) {bad or text!r}; choose from {', '.join(valid)}.")
+    return names
+
+
+def main(argv=None) -> int:
+    from dgacrl.config import ProfileSchema
+    from dgacrl.data.windows import EpisodeWindows, LabeledWindows
+    from dgacrl.improve.iteration import crossfit_values, extraction_labels, repair_failed_states
+    from dgacrl.improve.loop import open_store, read_run
+    from dgacrl.improve.methods import extraction_steps, get_method
+    from dgacrl.improve.policy_update import extraction_sampling, train_policy
+    from dgacrl.improve.rollouts import make_policy, record
+    from dgacrl.improve.run_setup import rollout_env, task_instruction
+    from dgacrl.seeds import TUNE_SEED_BASE
+    from dgacrl.train.bundle import load_bundle
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run")
+    ap.add_argument("--iteration", type=int, default=1)
+    ap.add_argument("--variants", default="start,filtered,paper,outcome")
+    ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per policy (tuning seeds)")
+    ap.add_argument("--first-seed", type=int, default=TUNE_SEED_BASE)
+    ap.add_argument("--guidance", default=None, help="CFG weights the CFGRL variants are evaluated at (default: "
+                                                     "the run's cfg.guidance)")
+    ap.add_argument("--steps", type=int, default=None, help="extraction budget (default: the run's)")
+    ap.add_argument("--seed", type=int, default=None, help="training seed (default: the run's)")
+    ap.add_argument("--demo-fraction", type=float, default=None, help="demo_fraction of the extractions")
+    ap.add_argument("--repair-fraction", type=float, default=None, help="repair_fraction of the extractions")
+    ap.add_argument("--repair", default=None, help="redo the iteration's DGAC with this dgac.scorer")
+    ap.add_argument("--set", action="append", default=[], help="dgac.* overrides for --repair, key=value")
+    ap.add_argument("--json", default=None, help="write the rows here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    variants = parse_variants(args.variants)
+    if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
+        raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
+
+    run, k = Path(args.run), args.iteration
+    cfg, done = read_run(run)
+    stored = json.loads((run / "stages.json").read_text())["config"]
+    cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init=stored.get("policy_init", "pretrained"),
+                  value_folds=stored.get("value_folds", 1), seed=cfg.seed if args.seed is None else args.seed,
+                  demo_fraction=args.demo_fraction, repair_fraction=args.repair_fraction)
+    cfg.validate()
+    labels_path = run / f"iter{k}" / "labels.pt"
+    if not labels_path.is_file():
+        raise SystemExit(f"{labels_path} is missing: iteration {k} of {run} has not reached its labels.")
+    current = run / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"
+    guidance_start = 1.0 if k == 1 else done[f"iter{k - 1}"]["guidance"]
+    init = current if cfg.policy_init == "previous" else None
+    if init is None:
+        raise SystemExit(f"{run} extracts from the human-pretrained policy (policy_init={cfg.policy_init}); this tool "
+                         "re-extracts from the previous stage (policy_init=previous) only.")
+    models, info = load_bundle(run / f"iter{k}" / "fv.pt")
+    store = open_store(cfg, info)
+    try:
+        sources = ("demo",) + tuple(f"rollout_iter{j}" for j in range(1, k + 1))
+        succ = store.episodes("success", sources=sources, require=True)
+        fail = store.episodes("fail", sources=sources)
+    finally:
+        store.close()
+    window, vocab = info["window"], info["vocab"]
+    all_set = EpisodeWindows(succ + fail, replace(window, indicator=1), vocab)
+    relabels = torch.load(labels_path, weights_only=False)["relabels"]
+    crossfit = crossfit_values(cfg, current, models, all_set, run / f"iter{k}") if cfg.value_folds > 1 else None
+    repair_stats = None
+    if args.repair is not None or args.set:
+        dgac = cfg.dgac
+        for item in args.set:
+            key, _, val = item.partition("=")
+            if not key.startswith("dgac.") or not hasattr(dgac, key[5:]):
+                raise SystemExit(f"--set {item!r}: only dgac.* settings (DGACSchema fields) can be set.")
+            dgac = replace(dgac, **{key[5:]: yaml.safe_load(val)})
+        if args.repair is not None:
+            dgac = replace(dgac, scorer=args.repair)
+        cfg = replace(cfg, dgac=dgac)
+        cfg.validate()
+        print(f"redoing DGAC: {', '.join([f'dgac.scorer={dgac.scorer}'] + args.set)}", flush=True)
+        relabels, repair_stats = repair_failed_states(cfg, get_method("dgac"), models, all_set, None, info,
+                                                      guidance_start, crossfit)
+        print(f"DGAC: {repair_stats}", flush=True)
+    steps = extraction_steps(cfg.profile) if args.steps is None else args.steps
+    guidances = [cfg.guidance] if args.guidance is None else [float(g) for g in args.guidance.split(",")]
+    n_rep = int(relabels["repaired"].sum()) if len(relabels["index"]) else 0
+    print(f"{run} iteration {k}: {len(succ)} successful, {len(fail)} failed episodes, {len(all_set)} windows, "
+          f"{n_rep} repaired; extraction {steps} steps from {current}; evaluation {args.episodes} episodes from "
+          f"seed {args.first_seed}", flush=True)
+
+    def evaluate(policy, guidance: float) -> dict:
+        deployed = make_policy(policy, info, task_instruction(cfg), guidance=guidance, execute=cfg.execute)
+        seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+        _, st = record(rollout_env(cfg, info), deployed, seeds, "tune", desc="eval", workers=1, frames=False)
+        lo, hi = st.ci95
+        return {"successes": st.successes, "episodes": st.episodes, "success_rate": st.success_rate,
+                "ci95": [lo, hi], "invalid": st.invalid}
+
+    rows = []
+    for name in variants:
+        t0 = time.perf_counter()
+        labels = None
+        if name == "start":
+            policy, data = load_bundle(current)[0]["policy"], "—"
+            evals = {guidance_start: evaluate(policy, guidance_start)}
+        else:
+            if name in ("bc_demos", "filtered"):
+                eps = [e for e in succ if e[1].get("source") == "demo"] if name == "bc_demos" else succ
+                base = EpisodeWindows(eps, replace(window, indicator=1), vocab)
+                train = LabeledWindows(base, torch.arange(len(base)),
+                                       sampling_weight=extraction_sampling(cfg, base, None))
+                objective, data = "bc", f"{len(eps)} episodes, {len(train)} windows"
+                gs = [1.0]
+            else:
+                label = name.removesuffix("-norepair")
+                rel = relabels if not name.endswith("-norepair") else {"index": torch.zeros(0, dtype=torch.long),
+                                                                        "repaired": torch.zeros(0, dtype=torch.bool)}
+                labels = extraction_labels(replace(cfg, cfgrl=replace(cfg.cfgrl, label=label)),
+                                           get_method("dgac"), models, all_set, rel, crossfit)
+                N = len(all_set)
+                chunk = relabeled = None
+                if len(rel["index"]):
+                    chunk, relabeled = torch.zeros(N, window.chunk, 20), torch.zeros(N, dtype=torch.bool)
+                    chunk[rel["index"]] = rel["action_chunk"]
+                    relabeled[rel["index"]] = rel["repaired"]
+                train = LabeledWindows(all_set, torch.arange(N), indicator=labels.indicator, action_chunk=chunk,
+                                       relabeled=relabeled,
+                                       sampling_weight=extraction_sampling(cfg, all_set, relabeled))
+                objective = "cfgrl"
+                data = f"{N} windows, {int(labels.indicator.sum())} with I = 1"
+                gs = guidances
+            with tempfile.TemporaryDirectory() as tmp:  # a fresh fit each time (a kept directory would resume)
+                policy = train_policy(cfg, init, train, Path(tmp), objective, steps)
+            evals = {g: evaluate(policy, g) for g in gs}
+        for g, ev in evals.items():
+            row = {"variant": name, "guidance": g, "data": data, **ev, "seconds": time.perf_counter() - t0}
+            if labels is not None and labels.stats is not None:
+                st = labels.stats.as_dict()
+                row["i1_from"] = [st["positive_from_success"], st["positive_from_fail"], st["positive_from_repair"]]
+                row["demo_positive"] = st["demo_positive"]
+            rows.append(row)
+            lo, hi = ev["ci95"]
+            print(f"| {name} | {g} | {data} | {ev['successes']}/{ev['episodes']} = {ev['success_rate']:.0%} "
+                  f"[{lo:.0%}, {hi:.0%}] |", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"run": str(run), "iteration": k, "steps": steps,
+                                                   "first_seed": args.first_seed, "repair": repair_stats,
+                                                   "dgac_overrides": args.set, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
