@@ -40,7 +40,7 @@ def label_rows(run: Path, k: int, labels: list[str], percentile: float = A.DEFAU
                bin_steps: int = 10) -> list[dict]:
     cfg, _ = read_run(run)
     models, info = load_bundle(run / f"iter{k}" / "fv.pt")
-    saved = torch.load(run / f"iter{k}" / "labels.pt", weights_only=False)
+    saved = torch.load(run / f"iter{k}" / "labels.pt", weights_only=True)
     relabels = saved["relabels"]
     if "value_gain" not in relabels:  # a method without repairs
         relabels = {**relabels, "value_gain": torch.zeros(len(relabels["index"]))}

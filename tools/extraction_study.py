@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         store.close()
     window, vocab = info["window"], info["vocab"]
     all_set = EpisodeWindows(succ + fail, replace(window, indicator=1), vocab)
-    relabels = torch.load(labels_path, weights_only=False)["relabels"]
+    relabels = torch.load(labels_path, weights_only=True)["relabels"]
     crossfit = crossfit_values(cfg, current, models, all_set, run / f"iter{k}") if cfg.value_folds > 1 else None
     repair_stats = None
     if args.repair is not None or args.set:

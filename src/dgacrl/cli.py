@@ -63,8 +63,14 @@ def conf_dir() -> str:
 
 
 def to_typed(cfg: DictConfig, schema: type):
-    """Hydra config → validated dataclass instance."""
-    obj = OmegaConf.to_object(cfg)
+    """Hydra config → validated dataclass instance; a required setting left out raises ``ValueError`` naming it."""
+    from omegaconf.errors import MissingMandatoryValue
+
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except MissingMandatoryValue as err:
+        key = getattr(err, "full_key", None) or str(err)
+        raise ValueError(f"the setting {key}= is required (e.g. `{key}=DIR`); see the command's docs.") from None
     if not isinstance(obj, schema):
         obj = schema(**obj)
     return obj
@@ -89,7 +95,7 @@ def main(argv: list[str] | None = None) -> None:
     def _run(cfg: DictConfig) -> None:
         try:
             cmd.run(to_typed(cfg, cmd.schema))
-        except ValueError as err:  # config errors: say what to change, no traceback
+        except (ValueError, FileNotFoundError) as err:  # config / input errors: say what to change, no traceback
             raise SystemExit(f"dgacrl {name}: {err}") from None
 
     sys.argv = [f"dgacrl {name}", *argv]

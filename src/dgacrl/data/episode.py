@@ -195,7 +195,8 @@ def list_episodes(root: str | os.PathLike) -> list[Path]:
         raise FileNotFoundError(f"No dataset directory at {root}.")
     paths = sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith(EPISODE_PREFIX))
     if not paths:
-        raise FileNotFoundError(f"No episodes ({EPISODE_PREFIX}NNNNNN/) under {root}.")
+        raise FileNotFoundError(f"No episodes ({EPISODE_PREFIX}NNNNNN/) under {root}: record some there first (e.g. "
+                                f"`dgacrl record-human out={root}`) or point data= at a directory of episodes.")
     return paths
 
 

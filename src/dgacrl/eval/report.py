@@ -68,7 +68,7 @@ def advantage_table(run: Path, iteration: int) -> dict[str, np.ndarray] | None:
     path = Path(run) / f"iter{iteration}" / "labels.pt"
     if not path.is_file():
         return None
-    labels = torch.load(path, weights_only=False)["labels"]
+    labels = torch.load(path, weights_only=True)["labels"]
     adv, split = labels["advantage"].numpy(), labels["split"].numpy()
     return {name: adv[split == s] for s, name in SPLIT_NAMES.items()}
 

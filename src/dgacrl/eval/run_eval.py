@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from dgacrl.config import EvalConfig
+from dgacrl.improve.run_files import read_json
 
 
 def run_eval(cfg: EvalConfig) -> dict:
@@ -17,19 +18,18 @@ def run_eval(cfg: EvalConfig) -> dict:
     cfg.validate()
     torch.set_num_threads(cfg.threads)
     run = Path(cfg.run)
-    results_path = run / "results.json"
-    if not results_path.is_file():
-        raise ValueError(f"run={cfg.run!r} has no results.json: it is not a finished `dgacrl improve` run.")
-    results = json.loads(results_path.read_text())
+    results = read_json(run / "results.json", f"run={cfg.run!r} must be a finished `dgacrl improve` run directory "
+                                               "(its results.json is written last); finish or re-run it.")
     models, info = load_bundle(run / "final_policy.pt")
     guidance = float(info["extra"].get("guidance", results["final"].get("guidance", 1.0)))
 
-    class _Cfg:  # the bits of ImproveConfig evaluate_policy reads
-        task, robot, execute, workers = results["task"], results["robot"], None, cfg.workers
+    class _Cfg:  # the bits of ImproveConfig evaluate_policy reads: the run's own task, robot and execute
+        task, robot, execute, workers = results["task"], results["robot"], results.get("execute"), cfg.workers
 
     ev = evaluate_policy(_Cfg, models, info, cfg.episodes, cfg.seed, guidance, f"eval {run.name}")
     out = {"success_rate": ev["success_rate"], "ci95": ev["ci95"], "episodes": ev["episodes"], "seed": cfg.seed,
-           "successes": ev["successes"], "guidance": guidance}
+           "successes": ev["successes"], "invalid": ev["invalid"], "guidance": guidance,
+           "execute": results.get("execute")}
     (run / f"eval_{cfg.seed}.json").write_text(json.dumps(out, indent=2))
     lo, hi = ev["ci95"]
     print(f"[eval] {results['method']} on {results['task']}/{results['robot']}: success {ev['successes']}/"

@@ -285,7 +285,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
             labels["value_crossfit"] = crossfit_report(models["value"], crossfit, all_set, seed=cfg.seed).to_dict()
         torch.save({"labels": labels, "relabels": relabels, "dgac": dgac_stats}, labels_path)
     else:  # resumed: the labels of the interrupted run
-        saved = torch.load(labels_path, weights_only=False)
+        saved = torch.load(labels_path, weights_only=True)
         labels, relabels, dgac_stats = saved["labels"], saved["relabels"], saved["dgac"]
         if labels.get("label", "paper") != cfg.cfgrl.label:
             raise ValueError(f"{labels_path} was labeled with cfgrl.label={labels.get('label', 'paper')!r}, not "

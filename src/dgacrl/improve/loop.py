@@ -28,6 +28,7 @@ from dgacrl.config import ImproveConfig, ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve.iteration import run_iteration
 from dgacrl.improve.methods import get_method
+from dgacrl.improve.run_files import cache_lock, file_digest, read_json, write_json_atomic
 from dgacrl.improve.policy_update import train_policy
 from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.improve.run_setup import log, rollout_env as _rollout_env, run_env as _env  # noqa: F401
@@ -36,6 +37,9 @@ from dgacrl.seeds import ADAPT_SEEDS, DEMO_SEEDS, EVAL_SEED_BASE, ROLLOUT_SEEDS,
 from dgacrl.train.bundle import load_bundle, save_bundle
 
 
+#: what to do about a corrupt stages.json (it is written atomically: only an outside hand corrupts it)
+STAGES_FIX = ("it records which stages of the run are done. Restore it (e.g. from a copy of the run), or move the "
+              "run directory away and start again with a new out=.")
 #: the settings a resumed run must share with the stored one (``stages.json``'s ``config``)
 IDENTITY = ("task", "robot", "method", "seed", "profile", "model", "dgac_scorer", "value_folds", "cfgrl_label",
             "dgac_reference_frame")
@@ -62,7 +66,7 @@ class Stages:
     def __init__(self, out: Path, config: dict):
         self.out = Path(out)
         self.path = out / "stages.json"
-        self.state = json.loads(self.path.read_text()) if self.path.is_file() else {"config": config, "done": {}}
+        self.state = read_json(self.path, STAGES_FIX) if self.path.is_file() else {"config": config, "done": {}}
         old = self.state["config"]
         if isinstance(old.get("profile"), dict):  # profile settings added since the run was made: their defaults
             old["profile"] = {**asdict(ProfileSchema()), **old["profile"]}
@@ -98,9 +102,7 @@ class Stages:
         return dict(total)
 
     def _write(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(self.state, indent=1))
-        os.replace(tmp, self.path)
+        write_json_atomic(self.path, self.state)
 
     def finish(self, name: str, result: dict) -> dict:
         stored = dict(result)
@@ -173,7 +175,7 @@ def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
     path = Path(run) / "stages.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: {run} is not a `dgacrl improve` run directory.")
-    state = json.loads(path.read_text())
+    state = read_json(path, STAGES_FIX)
     c = state["config"]
     return ImproveConfig(task=c["task"], robot=c["robot"], method=c["method"], seed=c["seed"], out=str(run)), \
         state["done"]
@@ -202,19 +204,23 @@ def _cache_key(*parts) -> str:
 # --- stage 1: human videos + pretraining ------------------------------------------------------------
 def stage_pretrain(cfg: ImproveConfig) -> Path:
     """The human-pretrained bundle: ``cfg.pretrained``, or recorded + pretrained into the cache."""
+    if cfg.pretrained:
+        return check_task_instruction(cfg, Path(cfg.pretrained))
+    root = Path(cfg.cache) / f"pretrain_{pretrain_cache_key(cfg)}"
+    with cache_lock(root):  # a run beside this one that needs the same model waits for it
+        return check_task_instruction(cfg, _fill_pretrain_cache(cfg, root))
+
+
+def _fill_pretrain_cache(cfg: ImproveConfig, root: Path) -> Path:
     from dgacrl.config import PretrainConfig, PretrainMetricsSchema, RecordHumanConfig, TrainerSchema
     from dgacrl.experts.human_recorder import next_index, record_corpus
     from dgacrl.train.pretrain import run_pretrain
 
-    if cfg.pretrained:
-        return check_task_instruction(cfg, Path(cfg.pretrained))
-    p = cfg.profile
-    mixture = cfg.human_mixture_weights()
-    root = Path(cfg.cache) / f"pretrain_{pretrain_cache_key(cfg)}"
+    p, mixture = cfg.profile, cfg.human_mixture_weights()
     bundle = root / "models.pt"
-    if bundle.is_file():
+    if usable_cached(bundle):
         log(f"human-pretrained models from the cache: {bundle}")
-        return check_task_instruction(cfg, bundle)
+        return bundle
     missing = p.human_episodes - next_index(root / "human")  # resumable: record only what is missing
     if missing > 0:
         log(f"recording {missing} human-video episodes (floating hand, mixture {mixture}) -> {root / 'human'}")
@@ -226,7 +232,24 @@ def stage_pretrain(cfg: ImproveConfig) -> Path:
         trainer=TrainerSchema(max_steps=p.pretrain_steps, batch_size=p.batch_size, threads=cfg.threads,
                               val_every=max(p.pretrain_steps // 2, 1), checkpoint_every=max(p.pretrain_steps // 4, 1)),
         metrics=PretrainMetricsSchema(dynamics_windows=256, policy_episodes=0)))
-    return check_task_instruction(cfg, bundle)
+    return bundle
+
+
+def usable_cached(bundle: Path) -> bool:
+    """Whether the cache holds a readable ``bundle``; an unreadable one (e.g. truncated by a full disk) is moved
+    aside to ``models.pt.unreadable`` (kept, not deleted) so that the stage rebuilds it."""
+    from dgacrl.train.bundle import BundleError
+
+    if not bundle.is_file():
+        return False
+    try:
+        load_bundle(bundle)
+        return True
+    except BundleError as err:
+        aside = bundle.with_name(bundle.name + ".unreadable")
+        os.replace(bundle, aside)
+        log(f"WARNING: the cached {bundle} is unreadable ({err}); moved to {aside}, rebuilding it")
+        return False
 
 
 def pretrain_cache_key(cfg: ImproveConfig) -> str:
@@ -259,17 +282,30 @@ def check_task_instruction(cfg: ImproveConfig, bundle: Path) -> Path:
 
 # --- stage 2: autonomous robot adaptation -----------------------------------------------------------
 def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
+    """The robot-adapted bundle, from the cache (filled under a lock) or adapted into it."""
+    p = cfg.profile
+    if p.adapt_episodes == 0 or p.adapt_steps == 0:
+        return pretrained
+    root = Path(cfg.cache) / f"adapt_{cfg.robot}_{adapt_cache_key(cfg, pretrained)}"
+    with cache_lock(root):  # a run beside this one that needs the same adaptation waits for it
+        return _fill_adapt_cache(cfg, pretrained, root)
+
+
+def adapt_cache_key(cfg: ImproveConfig, pretrained: Path) -> str:
+    """Cache key of the adapted bundle: the pretrained bundle's *content* (not its path or mtime), the robot, the
+    adaptation budget and the training seed (adaptation trains with ``seed=cfg.seed``)."""
+    p = cfg.profile
+    return _cache_key("adapt", file_digest(pretrained), cfg.robot, p.adapt_episodes, p.adapt_steps, p.batch_size,
+                      cfg.seed)
+
+
+def _fill_adapt_cache(cfg: ImproveConfig, pretrained: Path, root: Path) -> Path:
     from dgacrl.improve.adaptation import adapt_models, collect_adaptation_episodes
     from dgacrl.improve.proposer import AffordanceProposer
 
     p = cfg.profile
-    if p.adapt_episodes == 0 or p.adapt_steps == 0:
-        return pretrained
-    key = _cache_key("adapt", str(pretrained), os.path.getmtime(pretrained), cfg.robot, p.adapt_episodes,
-                     p.adapt_steps, p.batch_size)
-    root = Path(cfg.cache) / f"adapt_{cfg.robot}_{key}"
     bundle = root / "models.pt"
-    if bundle.is_file():
+    if usable_cached(bundle):
         log(f"adapted models from the cache: {bundle}")
         return bundle
     from dgacrl.data.episode import list_episodes, load_episode
@@ -427,7 +463,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     store.close()
     results = build_results(cfg, stages, final)
     results["seconds"] = stages.add_seconds({**timings, "total": time.perf_counter() - t_start})
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_json_atomic(out / "results.json", results)
     from dgacrl.eval.report import verdict, write_report
 
     write_report(out, results)
@@ -458,14 +494,16 @@ def build_results(cfg: ImproveConfig, stages: Stages, final: dict) -> dict:
     for name in ["bc"] + [f"iter{k}" for k in range(1, cfg.profile.iterations + 1)]:
         d = stages.done(name)
         if d:
-            st[name] = {"success_rate": d["success_rate"], "successes": d["successes"], "episodes": d["episodes"]}
+            st[name] = {"success_rate": d["success_rate"], "successes": d["successes"], "episodes": d["episodes"],
+                        "invalid": d.get("invalid", 0)}  # unstable episodes: counted as failures
             if "rollouts" in d:
                 st[name]["rollouts"] = d["rollouts"]
     results = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
-               "profile": cfg.profile.name, "policy_init": cfg.policy_init, "eval_episodes": final["episodes"],
+               "profile": cfg.profile.name, "policy_init": cfg.policy_init, "execute": cfg.execute,
+               "eval_episodes": final["episodes"],
                "policy_updates": policy_updates(cfg), "stages": st,
                "final": {"success_rate": final["success_rate"], "ci95": final["ci95"],
-                         "successes": final["successes"],
+                         "successes": final["successes"], "invalid": final.get("invalid", 0),
                          "first_eval_seed": final.get("first_eval_seed", cfg.eval_seed),  # the seeds it ran on
                          "guidance": final.get("guidance", 1.0)}}
     dg = [stages.done(f"iter{k}").get("dgac") for k in range(1, cfg.profile.iterations + 1)

@@ -49,10 +49,12 @@ def load_bundle(path: str | os.PathLike, expect_dims: dict | None = None):
     if not path.is_file():
         raise BundleError(f"No model bundle at {path}; run `dgacrl pretrain` first or fix the path.")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         raise BundleError(f"{path} is not a readable model bundle ({type(err).__name__}: {err}); it may be "
-                          "truncated. Re-run the stage that wrote it.") from None
+                          "truncated. A bundle of `dgacrl improve`'s cache is rebuilt by the next run (the unreadable "
+                          "file is kept beside it); a run's own stage bundle cannot be redone in place: start the "
+                          "run again with a new out=; a `dgacrl pretrain` bundle: run it again.") from None
     if not isinstance(payload, dict) or payload.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{path} is not a dgacrl model bundle.")
     if payload["version"] == 1:
