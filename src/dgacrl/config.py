@@ -317,6 +317,10 @@ class ProfileSchema:
 
 @dataclass
 class DGACSchema:
+    """DGAC's settings of ``dgacrl improve`` (``dgac.*``) and the defaults of ``dgac.DGACConfig`` (defined here
+    once; docs/dgac.md). ``similarity``: "relative" (the hands' relative scene, the loop's choice, consistent
+    with ``reference_frame="failed"``), "geometric" or "embedding"."""
+
     n_candidates: int = 16
     top_k: int = 8
     delta_v: float = 0.3

@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from torchrl.envs.transforms import Transform
 
 from dgacrl import keys
+from dgacrl.config import DGACSchema as _S
 from dgacrl.dgac import candidates as C
 from dgacrl.dgac import frame as F
 from dgacrl.dgac import retrieval as R
@@ -70,23 +71,24 @@ class DGACConfig:
     state comes from (``candidates.predicted_wrist``: f's effector tokens, or the command's pose with f's closure).
     """
 
-    n_candidates: int = 16
-    top_k: int = 8
-    delta_v: float = 0.3
-    delta_s: float = 0.3
+    # the settings ``dgacrl improve`` exposes take their defaults from its schema (one definition each)
+    n_candidates: int = _S.n_candidates
+    top_k: int = _S.top_k
+    delta_v: float = _S.delta_v
+    delta_s: float = _S.delta_s
     w_low: float = 0.1
     w_high: float = 1.0
     selection: str = "max"
     indicator: int = 1
-    policy_steps: int | None = 5
-    dynamics_steps: int | None = 1
-    batch_size: int = 32
-    similarity: str = "geometric"
-    sigma_s: float = 0.05
-    bf16: bool = False
+    policy_steps: int | None = _S.policy_steps
+    dynamics_steps: int | None = _S.dynamics_steps
+    batch_size: int = _S.batch_size
+    similarity: str = _S.similarity
+    sigma_s: float = _S.sigma_s
+    bf16: bool = _S.bf16
     seed: int = 0
-    reference_frame: str = "failed"
-    wrist_pose: str = "effector"
+    reference_frame: str = _S.reference_frame
+    wrist_pose: str = _S.wrist_pose
 
     def __post_init__(self) -> None:
         _int("n_candidates", self.n_candidates, 1, "it is N, the candidates per failed state (paper 16)")
