@@ -105,13 +105,26 @@ class TrainerSchema:
     checkpoint_every: int = 250
     log_every: int = 25
     threads: int = 1
+    #: Lightning's scale-out (docs/scaling.md): "auto" (one process) | "ddp" (the launcher re-runs the command
+    #: per process; for scripts and clusters) | "ddp_spawn" (spawns from this process; notebooks, tests); on
+    #: CPUs DDP uses gloo. ``devices`` processes (GPUs, or CPU processes) per node, ``num_nodes`` machines.
+    #: batch_size is per process; max_steps counts optimizer steps of the whole group.
+    strategy: str = "auto"
+    devices: int = 1
+    num_nodes: int = 1
+    accelerator: str = "auto"  # "cpu" forces CPU processes even where a GPU is present
 
     def validate(self) -> None:
-        for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads"):
+        for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads", "devices",
+                     "num_nodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"trainer.{name} must be >= 1, got {getattr(self, name)}.")
         if self.lr <= 0:
             raise ValueError(f"trainer.lr must be > 0, got {self.lr}.")
+        if self.strategy not in ("auto", "ddp", "ddp_spawn"):
+            raise ValueError(f"trainer.strategy must be auto, ddp or ddp_spawn, got {self.strategy!r}.")
+        if self.accelerator not in ("auto", "cpu", "gpu"):
+            raise ValueError(f"trainer.accelerator must be auto, cpu or gpu, got {self.accelerator!r}.")
 
 
 @dataclass

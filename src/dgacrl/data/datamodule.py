@@ -43,7 +43,10 @@ class WindowDataModule(L.LightningDataModule):
         self.train_set, self.val_set, self.batch_size, self.seed = train_set, val_set, batch_size, seed
 
     def train_dataloader(self) -> DataLoader:
-        g = torch.Generator().manual_seed(self.seed)
+        # under DDP every process draws its own stream (seed + rank); the samplers are endless and random, so
+        # Lightning's DistributedSampler (which would list them) is off (fit.make_trainer)
+        rank = self.trainer.global_rank if getattr(self, "trainer", None) is not None else 0
+        g = torch.Generator().manual_seed(self.seed + 100_003 * rank)
         weight = getattr(self.train_set, "sampling_weight", None)
         if weight is None:
             sampler = torch.utils.data.RandomSampler(self.train_set, replacement=True, num_samples=10**9, generator=g)
