@@ -61,3 +61,10 @@ def test_bench_env_prints_ratio():
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("box:hand")][0]
     ratio = float(line.split()[-1])
     assert 0.05 < ratio < 1.5
+
+
+def test_help_lists_the_commands(capsys):
+    main(["help"])
+    out = capsys.readouterr().out
+    for cmd in ("demo", "record-human", "pretrain", "improve", "eval", "probe", "--help"):
+        assert cmd in out, cmd

@@ -111,12 +111,17 @@ def test_notebook_opens_a_run(pretrained, tmp_path):
     nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "inspect_run.ipynb", as_version=4)
     os.environ["DGACRL_RUN"] = str(out)
     try:
+        before = sorted(p.name for p in out.iterdir())
         NotebookClient(nb, timeout=300, kernel_name="python3").execute()
+        assert sorted(p.name for p in out.iterdir()) == before  # it writes nothing into the run
     finally:
         del os.environ["DGACRL_RUN"]
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") for o in outputs)
     assert "dgac on box/franka" in text and "D_repair:" in text
-    assert (out / "advantages.png").is_file()
+    images = sum("image/png" in o.get("data", {}) for o in outputs)
+    assert images >= 3, f"{images} inline figures"  # success curve, loss curve, advantages (+ the repair)
+
 
 
 def test_table_separates_variants_and_refuses_duplicate_seeds(tmp_path):

@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", help="an episode directory (dgacrl record-human out=...)")
     ap.add_argument("--set", action="append", default=None, help="dynamics overrides, e.g. relative_actions=false")
-    ap.add_argument("--model", default="cpu", help="model preset (conf/model/)")
+    ap.add_argument("--model", default="cpu", help="model preset (src/dgacrl/conf/model/)")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--no-effector", action="store_true")
     ap.add_argument("--windows", type=int, default=512, help="held-out windows for the figures")

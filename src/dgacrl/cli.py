@@ -1,6 +1,6 @@
 """The ``dgacrl`` command: ``dgacrl [COMMAND] [hydra overrides...]``.
 
-Commands (each a Hydra config in ``conf/``):
+Commands (each a Hydra config in ``dgacrl/conf/``; ``dgacrl help`` prints this list):
   demo             scripted expert on Box for each embodiment: success rates + rollout videos
   expert-success   expert success table over embodiments × noise levels
   record-human     record the human-video corpus (floating hand) in the on-disk episode format
@@ -51,13 +51,13 @@ def _commands() -> dict[str, Command]:
 
 
 def conf_dir() -> str:
-    """The Hydra config directory: ``$DGACRL_CONF`` or the repository's ``conf/``."""
-    path = os.environ.get("DGACRL_CONF") or os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+    """The Hydra config directory: ``$DGACRL_CONF`` or the package's own ``dgacrl/conf/`` (installed with it)."""
+    path = os.environ.get("DGACRL_CONF") or os.path.join(os.path.dirname(__file__), "conf")
     path = os.path.abspath(path)
     if not os.path.isdir(path):
         raise FileNotFoundError(
             f"Hydra config directory not found at {path}. Install dgacrl from its repository "
-            "(`pip install -e .`) or set DGACRL_CONF to the repository's conf/ directory."
+            "(`pip install .`) or set DGACRL_CONF to a directory laid out like src/dgacrl/conf/."
         )
     return path
 
@@ -84,6 +84,14 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(int(os.environ.get("DGACRL_THREADS", "1")))
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = _commands()
+    if argv[:1] in (["help"], ["--help"], ["-h"]):
+        print(__doc__.strip() + "\n\n`dgacrl COMMAND --help` lists a command's settings (Hydra); README.md, docs/.")
+        return
+    if not argv:
+        print("dgacrl: no command given, running the README's main job `dgacrl improve` on its defaults: Box on the "
+              "Franka, quick profile (record human videos, pretrain, adapt, BC on 25 demos, 2 DGAC iterations, "
+              "evaluation), about 13-15 minutes on 2 CPU cores, results in outputs/DATE/TIME/. `dgacrl help` "
+              "lists the commands.", flush=True)
     name = "improve"
     if argv and not argv[0].startswith("-") and "=" not in argv[0]:
         name = argv.pop(0)

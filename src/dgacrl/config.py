@@ -148,7 +148,7 @@ class PretrainConfig:
     indicator: int = 2  # I of every human-video sample (2 = null)
     trainer: TrainerSchema = field(default_factory=TrainerSchema)
     metrics: PretrainMetricsSchema = field(default_factory=PretrainMetricsSchema)
-    model: Any = None  # a preset from conf/model/ (validated by dgacrl.models.config)
+    model: Any = None  # a preset from src/dgacrl/conf/model/ (validated by dgacrl.models.config)
 
     def validate(self) -> "PretrainConfig":
         import os

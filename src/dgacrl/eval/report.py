@@ -31,36 +31,82 @@ def verdict(results: dict) -> str:
                 "are within each other's 95% intervals: this run shows no significant change")
     if results.get("profile") == "quick":
         text += (" (quick profile: a small fraction of the paper's training budgets, sized to run in minutes, "
-                 "conf/profile/quick.yaml; measure the method with profile=default over 3 seeds, docs/results.md)")
+                 "src/dgacrl/conf/profile/quick.yaml; measure the method with profile=default over 3 seeds, docs/results.md)")
     return text + "."
 
 
 def stage_rows(results: dict) -> list[tuple[str, dict]]:
+    """``[(stage, result)]`` of every stage and the final evaluation, each with its 95% Wilson ``ci95``."""
+    from dgacrl.eval.stats import wilson_interval
+
     rows = list(results["stages"].items())
     rows.append(("final", {**results["final"], "episodes": results["eval_episodes"]}))
-    return rows
+    return [(n, r if "ci95" in r else {**r, "ci95": list(wilson_interval(r["successes"], r["episodes"]))})
+            for n, r in rows]
+
+
+def success_figure(results: dict):
+    """Success per stage (BC, each iteration, final) as a curve with 95% Wilson intervals -> ``Figure``
+    (object-oriented: no pyplot state, shown inline in a notebook, saved by ``plot_success``)."""
+    from matplotlib.figure import Figure
+
+    rows = stage_rows(results)
+    x = np.arange(len(rows))
+    rates = np.array([100 * r["success_rate"] for _, r in rows])
+    lo = np.array([100 * r["ci95"][0] for _, r in rows])
+    hi = np.array([100 * r["ci95"][1] for _, r in rows])
+    fig = Figure(figsize=(4.5, 3))
+    ax = fig.subplots()
+    ax.errorbar(x, rates, yerr=[rates - lo, hi - rates], fmt="o-", color="#4C72B0", capsize=3)
+    for i, r in enumerate(rates):
+        ax.text(i + 0.08, r + 1, f"{r:.0f}", fontsize=8)
+    ax.set_xticks(x, [n for n, _ in rows])
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%), 95% CI")
+    ax.set_title(f"{results['task']}/{results['robot']} — {results['method']} (seed {results['seed']})", fontsize=9)
+    fig.tight_layout()
+    return fig
 
 
 def plot_success(results: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = stage_rows(results)
-    names = [n for n, _ in rows]
-    rates = [100 * r["success_rate"] for _, r in rows]
-    fig, ax = plt.subplots(figsize=(4.5, 3))
-    ax.bar(names, rates, color=["#999999"] + ["#4C72B0"] * (len(names) - 2) + ["#DD8452"])
-    for i, r in enumerate(rates):
-        ax.text(i, r + 1, f"{r:.0f}", ha="center", fontsize=8)
-    ax.set_ylim(0, 105)
-    ax.set_ylabel("success rate (%)")
-    ax.set_title(f"{results['task']}/{results['robot']} — {results['method']} (seed {results['seed']})", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    success_figure(results).savefig(path, dpi=120)
     return path
+
+
+def iteration_dirs(run: Path) -> list[Path]:
+    """``run/iter1, iter2, ..., iter10`` in numeric order (a plain sort puts iter10 before iter2)."""
+    its = [p for p in Path(run).glob("iter*") if p.is_dir() and p.name[4:].isdigit()]
+    return sorted(its, key=lambda p: int(p.name[4:]))
+
+
+def loss_figure(run: Path):
+    """The policy's training loss of the BC stage and of each iteration's extraction (their CSV logs) ->
+    ``Figure``, or None for a run without logs."""
+    import csv
+
+    from matplotlib.figure import Figure
+
+    curves = []
+    for name, d in [("bc", Path(run) / "bc")] + [(p.name, p / "policy") for p in iteration_dirs(run)]:
+        files = sorted((d / "logs" / "csv").glob("version_*/metrics.csv"))
+        if not files:
+            continue
+        with open(files[-1]) as f:
+            rows = [r for r in csv.DictReader(f) if r.get("train/loss_policy")]
+        if rows:
+            curves.append((name, [int(r["step"]) for r in rows], [float(r["train/loss_policy"]) for r in rows]))
+    if not curves:
+        return None
+    fig = Figure(figsize=(4.5, 3))
+    ax = fig.subplots()
+    for name, steps, loss in curves:
+        ax.plot(steps, loss, label=name, lw=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("policy flow loss")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 def advantage_table(run: Path, iteration: int) -> dict[str, np.ndarray] | None:
@@ -73,17 +119,17 @@ def advantage_table(run: Path, iteration: int) -> dict[str, np.ndarray] | None:
     return {name: adv[split == s] for s, name in SPLIT_NAMES.items()}
 
 
-def plot_advantages(run: Path, iterations: int, path: Path) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def advantage_figure(run: Path, iterations: int):
+    """The advantage distributions of failed / repaired / successful windows per iteration (the paper's appendix
+    figure) -> ``Figure``, or None for a run without iteration labels."""
+    from matplotlib.figure import Figure
 
     tables = [(k, advantage_table(run, k)) for k in range(1, iterations + 1)]
     tables = [(k, t) for k, t in tables if t is not None]
     if not tables:
         return None
-    fig, axes = plt.subplots(1, len(tables), figsize=(4.5 * len(tables), 3), squeeze=False)
+    fig = Figure(figsize=(4.5 * len(tables), 3))
+    axes = fig.subplots(1, len(tables), squeeze=False)
     colors = {"successful": "#55A868", "failed": "#C44E52", "repaired": "#4C72B0"}
     for ax, (k, t) in zip(axes[0], tables):
         allv = np.concatenate([v for v in t.values() if len(v)])
@@ -95,8 +141,14 @@ def plot_advantages(run: Path, iterations: int, path: Path) -> Path | None:
         ax.set_xlabel("Â")
         ax.legend(fontsize=7)
     fig.tight_layout()
+    return fig
+
+
+def plot_advantages(run: Path, iterations: int, path: Path) -> Path | None:
+    fig = advantage_figure(run, iterations)
+    if fig is None:
+        return None
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
@@ -105,7 +157,7 @@ def write_report(run: str | Path, results: dict) -> Path:
     lines = [f"# {results['task']} / {results['robot']} — method `{results['method']}`, seed {results['seed']}",
              "", f"Profile `{results['profile']}`; evaluation seeds from {results['final']['first_eval_seed']} "
              "(disjoint from every training seed).", "",
-             "| stage | success | episodes | rollouts collected in the next stage |", "|---|---|---|---|"]
+             "| stage | success [95% CI] | episodes | rollouts collected in the next stage |", "|---|---|---|---|"]
     for name, r in stage_rows(results):
         roll = r.get("rollouts")
         roll = f"{roll['successes']}/{roll['episodes']}" if roll else ""
@@ -124,8 +176,17 @@ def write_report(run: str | Path, results: dict) -> Path:
     adv = plot_advantages(run, len(results["stages"]) - 1, run / "advantages.png")
     if adv is not None:
         lines += ["", f"![advantage distributions]({adv.name})"]
+    loss = loss_figure(run)
+    if loss is not None:
+        loss.savefig(run / "policy_loss.png", dpi=120)
+        lines += ["", "![policy training loss of BC and each extraction](policy_loss.png)"]
     if "seconds" in results:
         lines += ["", "Seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in results["seconds"].items())]
+    hydra = [f"`{p.relative_to(run)}`" for p in (run / ".hydra" / "config.yaml", run / ".hydra" / "overrides.yaml")
+             if p.is_file()]
+    lines += ["", "Settings: `stages.json` → `config`" + (f"; the command's config and overrides: {', '.join(hydra)}"
+                                                           if hydra else "") + ".",
+              f"Training logs (TensorBoard, CSV) under each stage's `logs/`: `tensorboard --logdir {run}`."]
     path = run / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -372,6 +372,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
               "cfgrl_label": cfg.cfgrl.label, "dgac_reference_frame": cfg.dgac.reference_frame,
               "settings": run_settings(cfg)}
     stages = Stages(out, json.loads(json.dumps(config, default=str)))
+    if stages.state["done"]:
+        log(f"resuming {out}: done stages {', '.join(stages.state['done'])} are skipped")
     p, t_start = cfg.profile, time.perf_counter()
     base_seed = cfg.seed * SEED_STRIDE
     timings: dict[str, float] = {}

@@ -3,8 +3,8 @@
 ``DataShapes`` holds the sizes fixed by the data (``Lz``, ``D``, ``Lp``, ``H'``, ``H``, language); each model
 config carries one, and ``ModelsConfig`` keeps the three consistent. ``D``, ``Lz`` and ``Lp`` default to the
 simulator's observation (object tokens, ``envs/observation.py``); for other data take them from a batch
-(``DataShapes.from_batch``) instead of writing them into YAML. The presets ``conf/model/paper.yaml`` and
-``conf/model/cpu.yaml`` give the architecture; ``load_model_config`` reads one and validates it.
+(``DataShapes.from_batch``) instead of writing them into YAML. The presets ``src/dgacrl/conf/model/paper.yaml`` and
+``src/dgacrl/conf/model/cpu.yaml`` give the architecture; ``load_model_config`` reads one and validates it.
 
 Every ``__post_init__`` fails with a message that says how to fix the value.
 """
@@ -292,13 +292,13 @@ def _checked(name: str, d: Mapping | None, kind: type) -> dict:
 
 
 def model_conf_dir() -> Path:
-    """``$DGACRL_CONF/model`` or the repository's ``conf/model`` (same rule as ``dgacrl.cli.conf_dir``)."""
-    root = os.environ.get("DGACRL_CONF") or Path(__file__).resolve().parents[3] / "conf"
+    """``$DGACRL_CONF/model`` or the package's ``dgacrl/conf/model`` (same rule as ``dgacrl.cli.conf_dir``)."""
+    root = os.environ.get("DGACRL_CONF") or Path(__file__).resolve().parents[1] / "conf"
     return Path(root) / "model"
 
 
 def load_model_config(name: str | Path = "cpu", overrides: Mapping | None = None) -> ModelsConfig:
-    """Read ``conf/model/{name}.yaml`` (or a YAML path), merge ``overrides`` (nested dict), validate."""
+    """Read ``src/dgacrl/conf/model/{name}.yaml`` (or a YAML path), merge ``overrides`` (nested dict), validate."""
     from omegaconf import OmegaConf
 
     path = Path(name)

@@ -1,5 +1,5 @@
 # `dgacrl pretrain data=DIR out=DIR`: joint human-video pretraining of π, f, V (paper, Training Details).
-# Model sizes come from conf/model/<preset>.yaml (cpu by default; `model=paper` for GPUs).
+# Model sizes come from src/dgacrl/conf/model/<preset>.yaml (cpu by default; `model=paper` for GPUs).
 defaults:
   - pretrain_schema
   - model: cpu
