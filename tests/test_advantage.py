@@ -453,6 +453,10 @@ def test_outcome_label_is_what_happened():
     expect[22] = 1  # repaired, predicted gain +0.6; 25 (gain -0.2) and 27 (not repaired) stay 0
     assert torch.equal(out.indicator, expect) and out.epsilon is None and out.epsilon_rows is None
     assert out.stats.demo_positive == 1.0 and out.stats.positive_from_fail == 0.0
+    # expert: the same, but the successful rollout (frames 11..21) is the policy's own behaviour: I = 0
+    out = extraction_labels(_improve_cfg("expert"), get_method("dgac"), {"value": StubValue()}, ds, relabels)
+    expect[11:22] = 0
+    assert torch.equal(out.indicator, expect) and out.stats.success_positive == pytest.approx(0.5)
 
 
 def test_extraction_batches_mix_demos_and_repairs_at_fixed_fractions():
@@ -489,7 +493,7 @@ def test_extraction_batches_mix_demos_and_repairs_at_fixed_fractions():
 
 def test_label_config_is_validated_before_any_work():
     assert _improve_cfg().cfgrl.label == "paper" and _improve_cfg().cfgrl.bc_uncond
-    assert set(LABELS) == {"paper", "per_step_cost", "subgoal", "time_to_go", "outcome"}
+    assert set(LABELS) == {"paper", "per_step_cost", "subgoal", "time_to_go", "outcome", "expert"}
     with pytest.raises(ValueError, match="Unknown cfgrl.label='recap'; choose one of paper, per_step_cost"):
         _improve_cfg("recap").validate()
     with pytest.raises(ValueError, match="cfgrl.bin_steps must be >= 1"):

@@ -17,7 +17,9 @@ Which windows get ``I = 1`` (``cfgrl.label``, ``LABELS``; docs/improvement.md): 
 eps), ``per_step_cost`` (RECAP's reward, -1/T_max per step, on the time-to-go read off V), ``subgoal`` (eps
 per subgoal of o_t), ``time_to_go`` (eps per bin of T - t) and ``outcome`` (no eps: I = 1 on every window of a
 successful episode and on every DGAC-repaired window whose predicted value gain is positive, I = 0 on the real windows of failed episodes; RECAP's rule
-for human interventions applied to demos, successes and repairs). In the loop every window, real or repaired, is
+for human interventions applied to demos, successes and repairs) and ``expert`` (the same with I = 1 only on the
+demos and the gainful repairs: every rollout window, successful or not, is the policy's own behaviour, I = 0, so
+that CFG contrasts the expert with the policy). In the loop every window, real or repaired, is
 scored at the dynamics model's horizon ``n = H - 1`` (``extraction_labels``).
 """
 
@@ -38,7 +40,7 @@ from dgacrl.data.windows import EpisodeWindows
 #: RECAP / ours (Appendix "Training Details"): eps is the 70th percentile of the advantages.
 DEFAULT_PERCENTILE = 70.0
 #: the labels of ``cfgrl.label``: how Â and eps are formed (docs/improvement.md "Which windows get I = 1")
-LABELS = ("paper", "per_step_cost", "subgoal", "time_to_go", "outcome")
+LABELS = ("paper", "per_step_cost", "subgoal", "time_to_go", "outcome", "expert")
 
 
 # --- pure math -----------------------------------------------------------------------------------------
@@ -379,6 +381,8 @@ def extraction_set_labels(value: ValueFn, dataset: EpisodeWindows, relabels: dic
     eps = eps_rows = None
     if label == "outcome":  # what happened, not Â: successes and DGAC's accepted repairs are the improvement
         ind = ((split == SPLIT_ID["success"]) | ((split == SPLIT_ID["repair"]) & (gain > 0))).long()
+    elif label == "expert":  # the demos and DGAC's gainful repairs against everything the policy did itself
+        ind = ((demo & (split == SPLIT_ID["success"])) | ((split == SPLIT_ID["repair"]) & (gain > 0))).long()
     elif groups is None:
         ind, eps = improvement_indicator(adv, percentile)
     else:
