@@ -615,3 +615,24 @@ def test_value_prediction_loss_trains_v_on_f_predictions_only() -> None:
         assert float(loss_fn(td, models.dynamics)) < 1e-8
     with pytest.raises(ValueError, match="prediction_weight"):
         tiny_models(value={"prediction_weight": -1.0})
+
+
+def test_indicator_in_time_starts_as_the_same_policy_and_then_separates_the_branches() -> None:
+    """policy.indicator_in_time: a zero-initialized indicator embedding added to the flow-time embedding; a
+    policy rebuilt with it from a trained one predicts the same, and the added weights split I = 0 from I = 1."""
+    from dgacrl.improve.policy_update import with_policy_overrides
+
+    models, batch = tiny_models()
+    base = models["policy"]
+    cond = with_policy_overrides(base, {"indicator_in_time": True}).eval()
+    a_tau, tau = torch.randn(8, base.horizon, base.action_dim), torch.rand(8)
+    with torch.no_grad():
+        for ind in (0, 1):
+            torch.testing.assert_close(cond.denoise(a_tau, tau, cond.encode(batch, indicator=ind)),
+                                       base.denoise(a_tau, tau, base.encode(batch, indicator=ind)))
+        cond.indicator_time.weight.normal_()
+        x0 = cond.denoise(a_tau, tau, cond.encode(batch, indicator=0))
+        x1 = cond.denoise(a_tau, tau, cond.encode(batch, indicator=1))
+    assert not torch.allclose(x0, x1)
+    with pytest.raises(TypeError):
+        with_policy_overrides(base, {"no_such_field": 1})

@@ -72,12 +72,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="training seed (default: the run's)")
     ap.add_argument("--demo-fraction", type=float, default=None, help="demo_fraction of the extractions")
     ap.add_argument("--repair-fraction", type=float, default=None, help="repair_fraction of the extractions")
+    ap.add_argument("--policy-set", action="append", default=[],
+                    help="PolicyConfig overrides of the re-extracted policies, key=value (e.g. indicator_in_time=true)")
     ap.add_argument("--repair", default=None, help="redo the iteration's DGAC with this dgac.scorer")
     ap.add_argument("--set", action="append", default=[], help="dgac.* overrides for --repair, key=value")
     ap.add_argument("--json", default=None, help="write the rows here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     variants = parse_variants(args.variants)
+    policy_overrides = {k: yaml.safe_load(v) for k, _, v in (s.partition("=") for s in args.policy_set)}
     if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
 
@@ -174,7 +177,7 @@ def main(argv=None) -> int:
                 data = f"{N} windows, {int(labels.indicator.sum())} with I = 1"
                 gs = guidances
             with tempfile.TemporaryDirectory() as tmp:  # a fresh fit each time (a kept directory would resume)
-                policy = train_policy(cfg, init, train, Path(tmp), objective, steps)
+                policy = train_policy(cfg, init, train, Path(tmp), objective, steps, policy_overrides)
             evals = {g: evaluate(policy, g) for g in gs}
         for g, ev in evals.items():
             row = {"variant": name, "guidance": g, "data": data, **ev, "seconds": time.perf_counter() - t0}
@@ -189,7 +192,8 @@ def main(argv=None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps({"run": str(run), "iteration": k, "steps": steps,
                                                    "first_seed": args.first_seed, "repair": repair_stats,
-                                                   "dgac_overrides": args.set, "rows": rows}, indent=1))
+                                                   "dgac_overrides": args.set, "policy_overrides": policy_overrides,
+                                                   "rows": rows}, indent=1))
     return 0
 
 

@@ -69,6 +69,7 @@ ADVANTAGE = "advantage"  # A_hat (Eq. advantage)
 # --- Model internals (models/policy.py): the encoded policy context h_t, exchanged with DGAC ----------
 CONTEXT = "context"  # [B, Lc, W] conditioning tokens of the policy encoder (h_t of Eq. comp_fm, encoded)
 CONTEXT_MASK = "context_mask"  # [B, Lc] bool, True where a conditioning token is real
+CONTEXT_COND = "context_cond"  # [B, W] the indicator's flow-time embedding (policy.indicator_in_time)
 
 # --- Self-improvement (DGAC, advantage-conditioned update) -----------------------------------------
 REPAIRED = "repaired"  # [B] bool, DGAC relabeled the action chunk of this failed window

@@ -52,12 +52,29 @@ def extraction_sampling(cfg: ImproveConfig, dataset, repaired: torch.Tensor | No
                            {"demo": cfg.demo_fraction, "repair": cfg.repair_fraction})
 
 
-def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective: str, steps: int):
-    """Policy extraction from the human-pretrained initialization (paper: same init every iteration)."""
+def with_policy_overrides(policy, overrides: dict):
+    """``policy`` rebuilt with ``PolicyConfig`` fields ``overrides`` (e.g. ``indicator_in_time=True``), its weights
+    kept; the parameters the change adds keep their (zero) initialization. Any other mismatch raises."""
+    from dataclasses import replace
+
+    fresh = type(policy)(replace(policy.cfg, **overrides))
+    missing, unexpected = fresh.load_state_dict(policy.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("indicator_time") for k in missing):
+        raise ValueError(f"policy overrides {overrides} change weights beyond the added ones: missing {missing}, "
+                         f"unexpected {unexpected}")
+    return fresh
+
+
+def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective: str, steps: int,
+                 policy_overrides: dict | None = None):
+    """Policy extraction from ``init`` (paper: the human-pretrained policy every iteration) by ``objective``;
+    ``policy_overrides``: ``with_policy_overrides`` before training (analysis tools)."""
     from dgacrl.objectives import FlowBCLoss
     from dgacrl.train.fit import fit
 
     models, info = load_bundle(init)
+    if policy_overrides:
+        models["policy"] = with_policy_overrides(models["policy"], policy_overrides)
     policy = models["policy"]
     if objective == "cfgrl":
         loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)

@@ -124,6 +124,10 @@ class PolicyConfig(TransformerConfig):
     policy_history: int = 1
     flow_steps: int = 10
     tau_dist: str = "uniform"
+    #: the improvement indicator also enters as an embedding added to the flow-time embedding (DiT-style class
+    #: conditioning, on every action token and the memory), besides its context token; zero-initialized, so it
+    #: starts as the same function (docs/deviations.md). False: the paper's context token only.
+    indicator_in_time: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -74,6 +74,7 @@ class FlowPolicy(nn.Module):
         self.token_in = nn.Linear(s.token_dim, W)
         self.language = LanguageEmbedding(W, s.vocab_size, s.lang_dim)
         self.indicator = nn.Embedding(NUM_INDICATORS, W)
+        self.indicator_time = nn.Embedding(NUM_INDICATORS, W) if cfg.indicator_in_time else None
         self.n_context = P + P * s.max_tokens + int(self.language.enabled) + 1
         self.context_pos = LearnedPositions(self.n_context, W)
         block = dict(width=W, heads=cfg.heads, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout)
@@ -89,6 +90,8 @@ class FlowPolicy(nn.Module):
         self.head = nn.Linear(W, s.action_dim)
         init_linear(self)
         nn.init.normal_(self.indicator.weight, std=0.02)
+        if self.indicator_time is not None:
+            nn.init.zeros_(self.indicator_time.weight)
         nn.init.zeros_(self.head.weight)  # x_hat = 0 (the mean action) at initialization
         nn.init.zeros_(self.head.bias)
 
@@ -131,7 +134,10 @@ class FlowPolicy(nn.Module):
         x, mask = self.context_pos(torch.cat(parts, dim=1)), torch.cat(masks, dim=1)
         for blk in self.encoder:
             x = blk(x, x_mask=mask)
-        return TensorDict({keys.CONTEXT: self.encoder_norm(x), keys.CONTEXT_MASK: mask}, batch_size=[B])
+        out = {keys.CONTEXT: self.encoder_norm(x), keys.CONTEXT_MASK: mask}
+        if self.indicator_time is not None:
+            out[keys.CONTEXT_COND] = self.indicator_time(ind)
+        return TensorDict(out, batch_size=[B])
 
     @staticmethod
     def expand_context(ctx: TensorDictBase, n: int) -> TensorDictBase:
@@ -143,6 +149,8 @@ class FlowPolicy(nn.Module):
     def denoise(self, a_tau: Tensor, tau: Tensor, ctx: TensorDictBase) -> Tensor:
         """``a^tau [B, H, 20] (normalized), tau [B], h_t -> x_hat [B, H, 20]`` (normalized clean chunk)."""
         e_tau = self.time(tau)  # [B, W]
+        if keys.CONTEXT_COND in ctx.keys():
+            e_tau = e_tau + ctx[keys.CONTEXT_COND]
         memory = torch.cat([e_tau[:, None], ctx[keys.CONTEXT]], dim=1)
         mem_mask = torch.cat([ctx[keys.CONTEXT_MASK].new_ones(a_tau.shape[0], 1), ctx[keys.CONTEXT_MASK]], dim=1)
         x = self.action_pos(self.action_in(a_tau)) + e_tau[:, None]
