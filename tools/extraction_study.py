@@ -52,7 +52,8 @@ def main(argv=None) -> int:
     from dgacrl.config import ProfileSchema
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
     from dgacrl.improve.iteration import crossfit_values, extraction_labels, repair_failed_states
-    from dgacrl.improve.loop import open_store, read_run
+    from dgacrl.eval.probe import load_iteration
+    from dgacrl.improve.loop import read_run
     from dgacrl.improve.methods import extraction_steps, get_method
     from dgacrl.improve.policy_update import extraction_sampling, train_policy
     from dgacrl.improve.rollouts import make_policy, record
@@ -85,7 +86,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
 
     run, k = Path(args.run), args.iteration
-    cfg, done = read_run(run)
+    cfg = read_run(run)[0]
     stored = json.loads((run / "stages.json").read_text())["config"]
     cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init=stored.get("policy_init", "pretrained"),
                   value_folds=stored.get("value_folds", 1), seed=cfg.seed if args.seed is None else args.seed,
@@ -95,19 +96,11 @@ def main(argv=None) -> int:
     if not labels_path.is_file():
         raise SystemExit(f"{labels_path} is missing: iteration {k} of {run} has not reached its labels.")
     current = run / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"
-    guidance_start = 1.0 if k == 1 else done[f"iter{k - 1}"]["guidance"]
     init = current if cfg.policy_init == "previous" else None
     if init is None:
         raise SystemExit(f"{run} extracts from the human-pretrained policy (policy_init={cfg.policy_init}); this tool "
                          "re-extracts from the previous stage (policy_init=previous) only.")
-    models, info = load_bundle(run / f"iter{k}" / "fv.pt")
-    store = open_store(cfg, info)
-    try:
-        sources = ("demo",) + tuple(f"rollout_iter{j}" for j in range(1, k + 1))
-        succ = store.episodes("success", sources=sources, require=True)
-        fail = store.episodes("fail", sources=sources)
-    finally:
-        store.close()
+    cfg, models, info, guidance_start, succ, fail = load_iteration(run, k, cfg)
     window, vocab = info["window"], info["vocab"]
     all_set = EpisodeWindows(succ + fail, replace(window, indicator=1), vocab)
     relabels = torch.load(labels_path, weights_only=True)["relabels"]

@@ -103,7 +103,9 @@ def _json_ready(obj, what: str):
         raise ExperienceStoreError(f"{what} must be JSON-serializable ({err}).") from None
 
 
-def _write_json_atomic(path: Path, obj: dict) -> None:
+def write_json_atomic(path: Path, obj) -> None:
+    """``obj`` as JSON into ``path`` through a unique temporary file, fsynced, then ``os.replace``: a crash leaves
+    the old file (the store's, and every run file's: ``improve/run_files``)."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         with open(tmp, "w") as f:
@@ -368,7 +370,7 @@ class ExperienceStore:
                 written.append(snaps_dir / name)
                 snapshots[split] = name
             state = {**self._state, "generation": gen, "snapshots": snapshots, "counts": self.counts()}
-            _write_json_atomic(self.root / STORE_FILE, state)
+            write_json_atomic(self.root / STORE_FILE, state)
         except BaseException:
             for p in written:
                 shutil.rmtree(p, ignore_errors=True)

@@ -23,6 +23,7 @@ from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
 from dgacrl.improve.methods import Method, extraction_steps
 from dgacrl.improve.policy_update import extraction_sampling, train_policy
+from dgacrl.improve.run_files import write_json_atomic
 from dgacrl.improve.run_setup import log, rollout_env, run_env, task_instruction, trainer_settings
 from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.train.bundle import load_bundle, save_bundle
@@ -41,9 +42,7 @@ class Progress:
 
     def mark(self, step: str, value) -> None:
         self.state[step] = value
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(self.state, indent=1))
-        os.replace(tmp, self.path)
+        write_json_atomic(self.path, self.state)
 
 
 def collect_rollouts(cfg, models, info, store, k: int, seeds: list[int], guidance: float) -> dict:
@@ -339,7 +338,5 @@ def iteration_probe(cfg, models, info: dict, store, out: Path, guidance: float) 
         return json.loads(path.read_text())
     result = probe_summary(cfg, models, info, store.episodes("success", require=True), guidance,
                            states=cfg.profile.probe_states)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(path, result)
     return result

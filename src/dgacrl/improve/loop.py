@@ -125,7 +125,7 @@ def run_settings(cfg: ImproveConfig) -> dict:
 
 
 def settings_diff(old: dict | None, new: dict | None, prefix: str = "") -> list[str]:
-    """``["dgac.delta_s: 0.3 (run) vs 0.2 (now)", ...]`` for the settings that differ; nothing for a run made
+    """``["dgac.delta_s=0.3 (the run) vs 0.2 (now)", ...]`` for the settings that differ; nothing for a run made
     before settings were recorded (``old`` None) or a setting it did not have."""
     if old is None or new is None:
         return []

@@ -29,11 +29,10 @@ def mixture_weights(groups: dict[str, torch.Tensor], fractions: dict[str, float 
     total = sum(fixed.values())
     if total > 1 + 1e-9:
         raise ValueError(f"the fixed batch fractions {fixed} add up to more than 1.")
-    share = {g: f for g, f in fixed.items()}
     rest_share = 1.0 - total if bool(rest.any()) else 0.0
-    norm = sum(share.values()) + rest_share
+    norm = total + rest_share  # < 1 only when every window is in a fixed group
     w = torch.zeros(n, dtype=torch.float64)
-    for g, f in share.items():
+    for g, f in fixed.items():
         w[groups[g]] = f / norm / int(groups[g].sum())
     if rest_share > 0:
         w[rest] = rest_share / norm / int(rest.sum())

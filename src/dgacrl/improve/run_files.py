@@ -1,5 +1,6 @@
 """The files of a run directory and of the shared cache: JSON read with an error that names the file and the
-fix, written atomically; an exclusive lock for a cache entry that several runs may fill at once."""
+fix, written atomically (the experience store's ``write_json_atomic``); an exclusive lock for a cache entry that
+several runs may fill at once."""
 
 from __future__ import annotations
 
@@ -7,8 +8,11 @@ import contextlib
 import fcntl
 import hashlib
 import json
-import os
 from pathlib import Path
+
+from dgacrl.data.experience import write_json_atomic
+
+__all__ = ["cache_lock", "file_digest", "read_json", "write_json_atomic"]
 
 
 def read_json(path: Path, fix: str) -> dict:
@@ -21,14 +25,6 @@ def read_json(path: Path, fix: str) -> dict:
         raise ValueError(f"{path} is missing: {fix}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path} is corrupt ({err}): {fix}") from None
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    """``obj`` as JSON into ``path`` through a temporary file and ``os.replace``: a crash leaves the old file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 @contextlib.contextmanager

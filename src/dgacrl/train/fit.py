@@ -21,8 +21,8 @@ def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L
     loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
                TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
     return L.Trainer(
-        accelerator=getattr(cfg, "accelerator", "auto"), devices=getattr(cfg, "devices", 1),
-        num_nodes=getattr(cfg, "num_nodes", 1), strategy=getattr(cfg, "strategy", "auto"), max_steps=max_steps, logger=loggers, callbacks=[ckpt, *callbacks],
+        accelerator=cfg.accelerator, devices=cfg.devices, num_nodes=cfg.num_nodes, strategy=cfg.strategy,
+        max_steps=max_steps, logger=loggers, callbacks=[ckpt, *callbacks],
         log_every_n_steps=cfg.log_every, val_check_interval=cfg.val_every if val else None,
         check_val_every_n_epoch=None, limit_val_batches=1.0 if val else 0, gradient_clip_val=cfg.grad_clip,
         enable_model_summary=False, num_sanity_val_steps=0, use_distributed_sampler=False,
