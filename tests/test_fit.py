@@ -31,3 +31,17 @@ def test_ema_weights_replace_the_last_iterate(tmp_path):
 def test_ema_decay_is_validated():
     with pytest.raises(ValueError, match="trainer.ema_decay must be in"):
         TrainerSchema(ema_decay=1.0).validate()
+
+
+def test_ema_warmup_ramps_the_decay_up():
+    from dgacrl.train.fit import ema_avg_fn
+
+    avg, cur = torch.zeros(3), torch.ones(3)
+    warm, plain = ema_avg_fn(0.999, warmup=True), ema_avg_fn(0.999, warmup=False)
+    # first update: d_0 = 1 / 10, the new iterate gets 0.9 of the weight
+    assert torch.allclose(warm(avg, cur, torch.tensor(0)), torch.full((3,), 0.9))
+    # after 1,000 updates the horizon is ~110 steps, not the 1,000 of a plain 0.999
+    assert torch.allclose(warm(avg, cur, torch.tensor(1000)), torch.full((3,), 9 / 1010))
+    assert torch.allclose(plain(avg, cur, torch.tensor(1000)), torch.full((3,), 0.001))
+    # the decay is capped at ema_decay
+    assert torch.allclose(warm(avg, cur, torch.tensor(10 ** 7)), torch.full((3,), 0.001))

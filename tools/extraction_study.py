@@ -119,6 +119,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repair-method", default="dgac",
                     help="the method whose selection redoes DGAC (dgac, or an ablation v2-v5: v2 copies the retrieved "
                          "reference's chunk)")
+    ap.add_argument("--oracle", default=None, choices=("expert", "expert-recovered"),
+                    help="replace the repairs by the scripted expert's chunk at the same failed states (the DAgger "
+                         "ceiling of DGAC's relabeling, improve/oracle.py); expert-recovered keeps only the states "
+                         "from which the expert still succeeds within the episode's budget")
+    ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
+                    help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
+                         "in at such a state (improve/oracle.resume_expert)")
+    ap.add_argument("--oracle-before", type=int, default=None,
+                    help="give the oracle's chunks only to failed states before this step of their episode")
     ap.add_argument("--branch-losses", action="store_true",
                     help="also report each re-extracted policy's flow-matching loss on demo / own-success / failed "
                          "windows under I = 1, 0, null (branch_losses)")
@@ -172,6 +181,24 @@ def main(argv=None) -> int:
         relabels, repair_stats = repair_failed_states(cfg, get_method(args.repair_method), models, all_set, None, info,
                                                       guidance_start, crossfit)
         print(f"DGAC: {repair_stats}", flush=True)
+    if args.oracle is not None:
+        from dgacrl.improve.oracle import expert_corrections
+        from dgacrl.improve.run_setup import run_env
+
+        env = run_env(cfg, info)
+        try:
+            relabels, oracle_stats = expert_corrections(env, all_set, relabels["index"],
+                                                              resume=args.oracle_resume)
+        finally:
+            env.close()
+        if args.oracle == "expert-recovered":
+            relabels["repaired"] = relabels["repaired"] & relabels["recovered"]
+        if args.oracle_before is not None:
+            step = relabels["index"] - all_set.ep_start[all_set.frame_episode[relabels["index"]]]
+            relabels["repaired"] = relabels["repaired"] & (step < args.oracle_before)
+        repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume,
+                        "before": args.oracle_before, **oracle_stats.as_dict()}
+        print(f"expert oracle: {repair_stats}", flush=True)
     steps = extraction_steps(cfg.profile) if args.steps is None else args.steps
     guidances = [cfg.guidance] if args.guidance is None else [float(g) for g in args.guidance.split(",")]
     n_rep = int(relabels["repaired"].sum()) if len(relabels["index"]) else 0
@@ -260,7 +287,7 @@ def main(argv=None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps({"run": str(run), "iteration": k, "steps": steps,
                                                    "first_seed": args.first_seed, "repair": repair_stats,
-                                                   "repair_method": args.repair_method,
+                                                   "repair_method": args.repair_method, "oracle": args.oracle,
                                                    "dgac_overrides": args.set, "policy_overrides": policy_overrides,
                                                    "trainer_overrides": args.trainer_set,
                                                    "cfgrl_overrides": args.cfgrl_set,

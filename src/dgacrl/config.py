@@ -117,6 +117,9 @@ class TrainerSchema:
     #: None: the last iterate (the paper names no averaging). The loop averages its policy stages only. Measured
     #: (docs/results.md): 0.999 removes the training-seed noise of 3,000-step stages and lags 1,000-step ones.
     ema_decay: float | None = None
+    #: ramp the average's decay up as min(ema_decay, (1 + n) / (10 + n)) after n updates (TensorFlow's
+    #: ExponentialMovingAverage ``num_updates``), so a short stage's average does not keep its first iterates
+    ema_warmup: bool = True
 
     def validate(self) -> None:
         for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads", "devices",

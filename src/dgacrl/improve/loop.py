@@ -121,7 +121,7 @@ def run_settings(cfg: ImproveConfig) -> dict:
                                   "policy_init": cfg.policy_init, "demo_fraction": cfg.demo_fraction,
                                   "repair_fraction": cfg.repair_fraction,
                                   "trainer": {k: getattr(cfg.trainer, k) for k in ("lr", "weight_decay", "grad_clip",
-                                                                                   "ema_decay")},
+                                                                                   "ema_decay", "ema_warmup")},
                                   "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture)},
                                  default=str))
 

@@ -5,12 +5,26 @@ from __future__ import annotations
 import os
 
 import lightning as L
-from lightning.pytorch.callbacks import EMAWeightAveraging, ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint, WeightAveraging
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from torch import nn
 
 from dgacrl.data.datamodule import WindowDataModule
 from dgacrl.train.module import JointModule, LossWeights, OptimConfig
+
+
+def ema_avg_fn(decay: float, warmup: bool = True):
+    """``AveragedModel``'s ``avg_fn``: ``θ̄ ← d θ̄ + (1 − d) θ`` with ``d = decay``, or with the warm-up
+    ``d_n = min(decay, (1 + n) / (10 + n))`` after ``n`` updates (TensorFlow's ``ExponentialMovingAverage`` with
+    ``num_updates``): the average's horizon grows with the stage, so a 1,000-step stage does not end on its first
+    iterates (0.999 alone keeps 37% of its weight there)."""
+
+    def avg(averaged, current, num_averaged):
+        n = float(num_averaged)
+        d = min(decay, (1.0 + n) / (10.0 + n)) if warmup else decay
+        return d * averaged + (1.0 - d) * current  # torch's get_ema_avg_fn form (buffers may be bool)
+
+    return avg
 
 
 def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L.Trainer:
@@ -19,7 +33,7 @@ def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L
     ckpt = ModelCheckpoint(dirpath=os.path.join(out, "checkpoints"), save_last=True, save_top_k=0,
                            every_n_train_steps=cfg.checkpoint_every)
     if cfg.ema_decay is not None:  # the averaged weights replace the trained ones when fit ends; a resume keeps the EMA
-        callbacks = [*callbacks, EMAWeightAveraging(decay=cfg.ema_decay)]
+        callbacks = [*callbacks, WeightAveraging(avg_fn=ema_avg_fn(cfg.ema_decay, cfg.ema_warmup))]
     loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
                TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
     return L.Trainer(

@@ -1,0 +1,127 @@
+"""Expert corrections at failed states: the DAgger ceiling of DGAC's relabeling. **An analysis tool of
+simulation, not the method** (no human or expert is asked anything in the loop).
+
+DGAC replaces the chunk of a failed state ``o_t`` by a better one. Its best case is the chunk the
+teleoperation expert would have given there: restore ``o_t`` (``sim_scorer.Replay``), resume the scripted
+expert at the phase of the state's subgoal (``RESUME_PHASE``) and let it act ``H`` steps closed loop. Training
+on the demos plus these chunks measures what a perfect selection at DGAC's states could give the policy;
+letting the expert go on to the episode's end says which failed states one could still turn into a success
+within the budget (``recovered``), the recoverability ground truth of the similarity gate.
+
+Where to resume (``resume``): ``"subgoal"`` starts the subgoal's first phase (a missed grasp re-approaches from
+the hover point); ``"state"`` starts the phase the demonstrations are in at such a state (a hand already in
+the cone above the object descends), so the corrections agree with the demos where the states look alike —
+a Markovian expert, as DAgger assumes.
+
+Used by ``tools/extraction_study.py --oracle expert``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from dgacrl import keys
+from dgacrl.data.windows import EpisodeWindows
+
+#: per task, the expert phase (``Phase.name``) resumed at each subgoal index (``TaskStatus.subgoal``)
+RESUME_PHASE = {"box": ("approach", "transport", "lower")}
+#: ``resume="state"``: a hand within this xy distance (m) of the object and below hover + tolerance descends
+#: (the failing Box policy misses its grasps 2-5 cm off the object: ``tools/extraction_study.py --oracle``)
+DESCEND_RADIUS = 0.05
+RESUMES = ("subgoal", "state")
+
+
+@dataclass
+class OracleStats:
+    """What ``expert_corrections`` did."""
+
+    states: int  # failed states asked for
+    corrected: int  # states given an expert chunk (not the episode's terminal frame)
+    recovered: int  # states from which the expert, going on, succeeds within the episode's budget
+    recovered_by_subgoal: dict[int, list[int]]  # subgoal -> [recovered, corrected]
+    seconds: float
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["recovered_by_subgoal"] = {str(k): v for k, v in self.recovered_by_subgoal.items()}
+        return d
+
+
+def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "subgoal"):
+    """The task's scripted expert (noise 0) set to the phase that ``RESUME_PHASE`` gives ``subgoal``; with
+    ``resume="state"`` (needs ``obs``) a hand already above the object (``DESCEND_RADIUS``) descends."""
+    from dgacrl.experts import make_expert
+    from dgacrl.experts.waypoints import token_pose
+
+    if resume not in RESUMES:
+        raise ValueError(f"Unknown oracle resume {resume!r}; choose one of {list(RESUMES)}.")
+
+    task = env.unwrapped.task
+    if task.name not in RESUME_PHASE:
+        raise ValueError(f"The expert oracle knows where to resume the {sorted(RESUME_PHASE)} experts only, not "
+                         f"{task.name!r}: add its subgoal -> phase names to RESUME_PHASE (dgacrl/improve/oracle.py).")
+    expert = make_expert(env, noise=0.0, seed=0)
+    names = [p.name for p in expert.phases]
+    phase = RESUME_PHASE[task.name][min(int(subgoal), len(RESUME_PHASE[task.name]) - 1)]
+    if resume == "state" and phase == "approach":
+        approach = expert.phases[names.index("approach")]
+        hover, _, _ = approach.waypoint(obs)
+        hand = np.asarray(obs[keys.WRIST][:3], dtype=np.float64)
+        obj, _ = token_pose(obs, 0)
+        if np.linalg.norm(hand[:2] - obj[:2]) < DESCEND_RADIUS and hand[2] < hover[2] + approach.tol:
+            phase = "descend"
+    expert.phase = names.index(phase)
+    return expert
+
+
+def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end: bool = True,
+                       resume: str = "subgoal") -> tuple[dict, OracleStats]:
+    """The expert's chunk at each failed window of ``all_set`` (global window ``index [R]``).
+
+    ``env``: the run's gymnasium env (a ``ManipulationEnv``, deterministic replay). Returns ``relabels`` in
+    ``iteration.repair_failed_states``' format — ``index [R]``, ``action_chunk [R, H, 20]`` (the expert's
+    commands; padded with its last one where the episode ended inside the chunk), ``repaired [R]`` (False
+    only for terminal frames), ``value_gain [R]`` (zeros: nothing is scored) — plus ``recovered [R]`` and the
+    stats. ``to_end``: let the expert go on after the chunk to see whether the state is recoverable; ``resume``:
+    where the expert starts (``resume_expert``)."""
+    from dgacrl.improve.sim_scorer import Replay
+
+    t0 = time.perf_counter()
+    horizon = all_set.cfg.chunk
+    base = env.unwrapped
+    ep_of = all_set.frame_episode[index]
+    step_of = index - all_set.ep_start[ep_of]
+    order = sorted(range(len(index)), key=lambda r: (int(ep_of[r]), int(step_of[r])))  # one replay per episode
+    chunks = torch.zeros(len(index), horizon, 20)
+    repaired = torch.zeros(len(index), dtype=torch.bool)
+    recovered = torch.zeros(len(index), dtype=torch.bool)
+    subgoals = torch.zeros(len(index), dtype=torch.long)
+    replay = Replay(env, all_set)
+    for r in order:
+        snap = replay.at(int(ep_of[r]), int(step_of[r]))
+        if snap.done:
+            continue
+        status = base.task.evaluate(base.model, base.data, base.embodiment)
+        subgoals[r] = status.subgoal
+        expert = resume_expert(env, status.subgoal, snap.obs, resume)
+        obs, ended, actions = snap.obs, False, []
+        while not ended and (to_end or len(actions) < horizon):
+            action = expert.act(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            actions.append(action)
+            ended = terminated or truncated or bool(info[keys.INVALID])
+            recovered[r] = bool(terminated and not info[keys.INVALID])
+        chunk = np.stack(actions[:horizon] + [actions[min(len(actions), horizon) - 1]] * (horizon - len(actions)))
+        chunks[r] = torch.from_numpy(chunk)
+        repaired[r] = True
+    by_subgoal = {int(g): [int((recovered & repaired & (subgoals == g)).sum()), int((repaired & (subgoals == g)).sum())]
+                  for g in torch.unique(subgoals[repaired]).tolist()}
+    stats = OracleStats(states=len(index), corrected=int(repaired.sum()), recovered=int(recovered.sum()),
+                        recovered_by_subgoal=by_subgoal, seconds=time.perf_counter() - t0)
+    relabels = {"index": index, "action_chunk": chunks, "repaired": repaired, "value_gain": torch.zeros(len(index)),
+                "recovered": recovered}
+    return relabels, stats
