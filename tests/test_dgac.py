@@ -293,7 +293,7 @@ def test_config_validation_messages():
                        (dict(w_low=0.5, w_high=0.2), "w_low <= w_high"), (dict(n_candidates=0), "n_candidates"),
                        (dict(policy_steps=0), "policy_steps"), (dict(indicator=3), "indicator"),
                        (dict(similarity="cosine"), "valid: "), (dict(sigma_s=0.0), "sigma_s"),
-                       (dict(reference_frame="world"), "valid: \\['failed', 'absolute'\\]")):
+                       (dict(reference_frame="world"), "valid: \\['failed', 'object', 'absolute'\\]")):
         with pytest.raises(ValueError, match=match):
             DGACConfig(**bad)
     assert DGACConfig(policy_steps=None).policy_steps is None
@@ -388,9 +388,44 @@ def test_reference_frame_removes_the_layout_offset(models, data):
     same, moved = chunks(fail, "failed"), chunks(shifted, "failed")
     torch.testing.assert_close(moved[0], same[0], atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(moved[1], same[1], atol=1e-4, rtol=1e-4)
+    by_object = chunks(shifted, "object")  # a rigid shift moves the objects as much as the hand
+    torch.testing.assert_close(by_object[0], same[0], atol=1e-4, rtol=1e-4)
     absolute = chunks(shifted, "absolute")
     torch.testing.assert_close(chunks(fail, "absolute")[0], same[0], atol=1e-4, rtol=1e-4)  # Δ = 0: no change
     assert (absolute[0] - same[0]).abs().max() > 1e-2  # the absolute reference pulls toward the other layout
+
+
+def test_object_frame_keeps_the_reference_hand_relative_to_the_object(data):
+    """``reference_frame="object"``: the reference is moved so the object nearest the failed hand coincides; its
+    hand keeps its pose relative to that object (where the successful trajectory held it)."""
+    from dgacrl.world_state import object_token_mask
+
+    fail = data[1][:3].clone()
+    hand_shift = torch.tensor([[0.03, 0.0, 0.0], [0.0, -0.04, 0.02], [0.01, 0.01, 0.0]])
+    ref = fail.clone()  # the same scene with the hand displaced relative to every object
+    for key in (keys.WRIST, keys.HIST_WRIST, keys.ACTION_CHUNK):
+        x = ref[key].clone()
+        x[..., 0:3] += hand_shift.reshape(3, *([1] * (x.ndim - 2)), 3)
+        ref.set(key, x)
+    torch.testing.assert_close(F.object_delta(fail, ref), torch.zeros(3, 3))  # objects already coincide
+    torch.testing.assert_close(F.frame_delta("failed", fail, ref), -hand_shift)
+    layout = torch.tensor([[0.2, 0.1, 0.0], [-0.1, 0.3, 0.0], [0.0, 0.0, 0.05]])
+    moved = F.translate_window(ref, layout)  # and on another spot of the table
+    torch.testing.assert_close(F.object_delta(fail, moved), -layout)
+    # k is the real object nearest the failed hand
+    obj = object_token_mask(fail[keys.TOKENS], fail[keys.TOKEN_MASK])
+    pos = fail[keys.TOKENS][..., :3]
+    reach = (pos - fail[keys.WRIST][:, None, :3]).norm(dim=-1).masked_fill(~obj, float("inf"))
+    k = reach.argmin(1)
+    other = fail.clone()
+    tokens = other[keys.TOKENS].clone()
+    far = obj.clone()
+    far[torch.arange(3), k] = False
+    tokens[..., :3] += 0.5 * far[..., None]  # move every object but k: the delta does not change
+    other.set(keys.TOKENS, tokens)
+    torch.testing.assert_close(F.object_delta(fail, other), torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="no translation"):
+        F.frame_delta("absolute", fail, ref)
 
 
 def test_predicted_wrist_pose_from_the_command_keeps_f_closure():

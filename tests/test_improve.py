@@ -278,5 +278,16 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     res = json.loads(table.read_text())
     assert res["repair"]["repaired"] == res["repair"]["recoverable"] == res["repair"]["failed_states"]
     assert res["repair_method"] == "v2"
+    # the expert oracle at every 3rd failed frame, and the distance of the run's repairs to the expert's chunks
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "expert",
+                       "--oracle-resume", "state", "--oracle-stride", "3", "--compare-oracle", "--episodes", "1",
+                       "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["oracle"] == "expert" and res["repair"]["resume"] == "state"
+    assert res["repair"]["corrected"] >= 1 and res["repair"]["recovered"] <= res["repair"]["corrected"]
+    assert f"{res['repair']['corrected']} repaired windows" in res["rows"][0]["data"]
+    d = res["oracle_distance"]
+    assert d["repaired_states"] == res["repair"]["corrected"] and d["repair_to_expert_cm"] < 1e-4  # its own chunks
+    assert d["own_to_expert_all_cm"] >= 0
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")

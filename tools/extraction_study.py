@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from dgacrl import keys
 from dgacrl.improve.advantage import LABELS
 
 
@@ -62,8 +63,6 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
     windows of each group (``{name: global indices [M]}`` of ``windows``, e.g. demo / own successes / failed), the
     same noise and flow times under I = 1, 0 and null, averaged over ``draws`` draws -> ``{"demo/I=1": loss, ...}``.
     A branch that learned what it is conditioned on fits the demos best under I = 1 and the failures under I = 0."""
-    from dgacrl import keys
-
     gen = torch.Generator().manual_seed(seed)
     sums: dict[str, float] = {}
     policy.eval()
@@ -126,8 +125,14 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
                     help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
                          "in at such a state (improve/oracle.resume_expert)")
+    ap.add_argument("--oracle-stride", type=int, default=None,
+                    help="give the oracle's chunks to every K-th frame of the failed episodes (default: the states "
+                         "DGAC processed, every repair_stride-th)")
     ap.add_argument("--oracle-before", type=int, default=None,
                     help="give the oracle's chunks only to failed states before this step of their episode")
+    ap.add_argument("--compare-oracle", action="store_true",
+                    help="also report how far the repaired chunks are from the expert's (resume=state) at the same "
+                         "states, against the failing chunks' distance (improve/oracle.chunk_distance)")
     ap.add_argument("--branch-losses", action="store_true",
                     help="also report each re-extracted policy's flow-matching loss on demo / own-success / failed "
                          "windows under I = 1, 0, null (branch_losses)")
@@ -185,9 +190,15 @@ def main(argv=None) -> int:
         from dgacrl.improve.oracle import expert_corrections
         from dgacrl.improve.run_setup import run_env
 
+        states = relabels["index"]
+        if args.oracle_stride is not None:
+            step = torch.arange(len(all_set)) - all_set.ep_start[all_set.frame_episode]
+            last = step == all_set.ep_len[all_set.frame_episode] - 1
+            states = torch.nonzero(~all_set.ep_success[all_set.frame_episode] & ~last
+                                   & (step % args.oracle_stride == 0)).squeeze(-1)
         env = run_env(cfg, info)
         try:
-            relabels, oracle_stats = expert_corrections(env, all_set, relabels["index"],
+            relabels, oracle_stats = expert_corrections(env, all_set, states,
                                                               resume=args.oracle_resume)
         finally:
             env.close()
@@ -197,8 +208,26 @@ def main(argv=None) -> int:
             step = relabels["index"] - all_set.ep_start[all_set.frame_episode[relabels["index"]]]
             relabels["repaired"] = relabels["repaired"] & (step < args.oracle_before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume,
-                        "before": args.oracle_before, **oracle_stats.as_dict()}
+                        "before": args.oracle_before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
+    oracle_distance = None
+    if args.compare_oracle and len(relabels["index"]):
+        from dgacrl.improve.oracle import chunk_distance, expert_corrections
+        from dgacrl.improve.run_setup import run_env
+
+        env = run_env(cfg, info)
+        try:
+            expert = expert_corrections(env, all_set, relabels["index"], to_end=False, resume="state")[0]
+        finally:
+            env.close()
+        own = all_set.__getitems__(relabels["index"])[keys.ACTION_CHUNK]
+        rep = relabels["repaired"]
+        d_rep, d_own = chunk_distance(relabels["action_chunk"], expert["action_chunk"]), chunk_distance(own, expert["action_chunk"])
+        oracle_distance = {"repaired_states": int(rep.sum()),
+                           "repair_to_expert_cm": 100 * float(d_rep[rep].mean()) if rep.any() else None,
+                           "own_to_expert_cm": 100 * float(d_own[rep].mean()) if rep.any() else None,
+                           "own_to_expert_all_cm": 100 * float(d_own.mean())}
+        print(f"distance to the expert's chunk: {oracle_distance}", flush=True)
     steps = extraction_steps(cfg.profile) if args.steps is None else args.steps
     guidances = [cfg.guidance] if args.guidance is None else [float(g) for g in args.guidance.split(",")]
     n_rep = int(relabels["repaired"].sum()) if len(relabels["index"]) else 0
@@ -288,6 +317,7 @@ def main(argv=None) -> int:
             Path(args.json).write_text(json.dumps({"run": str(run), "iteration": k, "steps": steps,
                                                    "first_seed": args.first_seed, "repair": repair_stats,
                                                    "repair_method": args.repair_method, "oracle": args.oracle,
+                                                   "oracle_distance": oracle_distance,
                                                    "dgac_overrides": args.set, "policy_overrides": policy_overrides,
                                                    "trainer_overrides": args.trainer_set,
                                                    "cfgrl_overrides": args.cfgrl_set,

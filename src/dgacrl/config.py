@@ -354,7 +354,9 @@ class DGACSchema:
     sigma_s: float = 0.05
     bf16: bool = False
     #: the frame of the reference context h~_t: "failed" (translated so its hand 0 sits on the failed state's;
-    #: consistent with the hand-relative similarity) | "absolute" (as recorded); DGACConfig.reference_frame
+    #: consistent with the hand-relative similarity) | "object" (translated so the object nearest the failed hand
+    #: sits on it: the reference's hand keeps its object-relative pose) | "absolute" (as recorded);
+    #: DGACConfig.reference_frame
     reference_frame: str = "failed"
     #: the pose of V's wrist in a predicted state (dgac/candidates.predicted_wrist): "effector" (f's predicted
     #: effector token) | "command" (the chunk's a_{t+H-2}, with f's closure); DGACConfig.wrist_pose

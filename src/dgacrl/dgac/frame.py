@@ -11,16 +11,20 @@ the failed state's hand is and its objects keep their hand-relative positions. R
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
 from dgacrl import keys
 from dgacrl.geometry import HAND_DIM, NUM_HANDS, POS
-from dgacrl.world_state import TOKEN_POSITION
+from dgacrl.world_state import TOKEN_POSITION, object_token_mask
 
 #: ``DGACConfig.reference_frame``: "failed" = ``h~_t`` encoded from the reference translated into the failed
-#: state's frame (``translate_window``), "absolute" = from the reference as recorded (world frame).
-REFERENCE_FRAMES = ("failed", "absolute")
+#: state's frame (``translate_window``) so that its hand sits on the failed state's hand, "object" = translated
+#: so that the object nearest the failed state's hand sits on that object (``object_delta``: the reference's
+#: hand keeps its pose *relative to the object*, where the successful trajectory had it), "absolute" = from the
+#: reference as recorded (world frame).
+REFERENCE_FRAMES = ("failed", "object", "absolute")
 
 #: 20-D wrist / action keys (``geometry`` layout: hand ``k`` at ``[10k : 10k + 10]``, position first)
 HAND_KEYS = (keys.WRIST, keys.HIST_WRIST, keys.ACTION_CHUNK, keys.ORIGINAL_ACTION)
@@ -56,6 +60,32 @@ def reference_delta(wrist_t: Tensor, wrist_ref: Tensor) -> Tensor:
     """``delta [B, 3] = p_0(s_t) - p_0(s~_t)`` from the wrist states ``s_t [B, 20]`` (failed) and ``s~_t [B, 20]``
     (reference) at ``t``: the translation that puts the reference's hand 0 on the failed state's."""
     return hand0_position(wrist_t).float() - hand0_position(wrist_ref).float()
+
+
+def object_delta(td: TensorDictBase, ref: TensorDictBase) -> Tensor:
+    """``delta [B, 3] = x_k(o_t) - x_k(o~_t)``: the translation that puts the reference's object ``k`` on the failed
+    state's, with ``k`` the real object token of ``td`` (failed states ``[B]``: ``tokens``, ``token_mask``,
+    ``wrist_state``) nearest to its hand 0; ``ref`` the references ``[B]`` (same token layout). Where ``k`` is no
+    real object of the reference (or a state has no object) the hands are aligned instead (``reference_delta``)."""
+    obj_t = object_token_mask(td[keys.TOKENS], td[keys.TOKEN_MASK])
+    obj_r = object_token_mask(ref[keys.TOKENS], ref[keys.TOKEN_MASK])
+    pos_t, pos_r = td[keys.TOKENS][..., TOKEN_POSITION].float(), ref[keys.TOKENS][..., TOKEN_POSITION].float()
+    reach = (pos_t - hand0_position(td[keys.WRIST]).float()[:, None]).norm(dim=-1).masked_fill(~obj_t, float("inf"))
+    k = reach.argmin(dim=1)
+    rows = torch.arange(len(k), device=k.device)
+    ok = obj_t[rows, k] & obj_r[rows, k]
+    delta = pos_t[rows, k] - pos_r[rows, k]
+    return torch.where(ok[:, None], delta, reference_delta(td[keys.WRIST], ref[keys.WRIST]))
+
+
+def frame_delta(frame: str, td: TensorDictBase, ref: TensorDictBase) -> Tensor:
+    """``delta [B, 3]`` of ``reference_frame`` ``frame`` ("failed": ``reference_delta``, "object": ``object_delta``)
+    between failed states ``td [B]`` and references ``ref [B]``."""
+    if frame == "failed":
+        return reference_delta(td[keys.WRIST], ref[keys.WRIST])
+    if frame == "object":
+        return object_delta(td, ref)
+    raise ValueError(f"reference_frame {frame!r} has no translation (absolute keeps the reference as recorded)")
 
 
 def translate_window(td: TensorDictBase, delta: Tensor) -> TensorDictBase:
@@ -106,5 +136,5 @@ def encoder_window(td: TensorDictBase, history: int | None = None) -> TensorDict
     return out
 
 
-__all__ = ["ENCODER_KEYS", "REFERENCE_FRAMES", "check_reference_frame", "encoder_window", "reference_delta",
-           "translate_window"]
+__all__ = ["ENCODER_KEYS", "REFERENCE_FRAMES", "check_reference_frame", "encoder_window", "frame_delta",
+           "object_delta", "reference_delta", "translate_window"]

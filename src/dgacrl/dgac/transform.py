@@ -42,7 +42,7 @@ IN_KEYS = (keys.TOKENS, keys.TOKEN_MASK, keys.POINTS, keys.POINT_VISIBLE, keys.W
 OUT_KEYS = (keys.ACTION_CHUNK, keys.ORIGINAL_ACTION, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX,
             keys.SIMILARITY, keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN)
 FEATURES = "features"  # nested key of the bank: the similarity features of D_succ
-WINDOW = "window"  # nested key of the bank (reference_frame="failed"): the raw encoder keys of D_succ
+WINDOW = "window"  # nested key of the bank (reference_frame "failed" / "object"): the raw encoder keys of D_succ
 #: ``scorer(td [R], chunks [R, N, H, 20]) -> [R, N]``: replaces ``V(f(o, a))``; NaN for all of a state's
 #: candidates = the state is not scored (it keeps its action, ``repaired`` False)
 Scorer = Callable[[TensorDictBase, Tensor], Tensor]
@@ -66,7 +66,8 @@ class DGACConfig:
     states per chunk (``batch_size * n_candidates`` rows per forward); ``bf16`` runs the networks under
     bfloat16 autocast; ``seed`` seeds the transform's generator. ``reference_frame``: ``"failed"`` encodes
     ``h~_t`` from the reference translated into the failed state's frame (its hand-0 wrist on the failed
-    state's, ``frame.translate_window``), per failed state; ``"absolute"`` from the reference as recorded,
+    state's, ``frame.translate_window``), per failed state; ``"object"`` likewise with the object nearest the
+    failed hand on the failed state's object (``frame.object_delta``); ``"absolute"`` from the reference as recorded,
     once at ``set_reference`` (docs/dgac.md, "Reference frame"). ``wrist_pose``: where V's wrist of a predicted
     state comes from (``candidates.predicted_wrist``: f's effector tokens, or the command's pose with f's closure).
     """
@@ -223,7 +224,7 @@ class DGACTransform(Transform):
         with _eval(self.policy, self.value), self._autocast():
             bank = build_reference_bank(self.policy, self.value, self.similarity, succ_windows, self.cfg.indicator,
                                         keep_actions=self.mode == "reference",
-                                        keep_windows=self.cfg.reference_frame == "failed")
+                                        keep_windows=self.cfg.reference_frame != "absolute")
         self._bank = bank
         return self
 
@@ -344,7 +345,8 @@ class DGACTransform(Transform):
     def reference_context(self, td: TensorDictBase, ref: Tensor) -> TensorDictBase:
         """``h~_t [R]`` (``context``, ``context_mask``) of the references ``ref [R]`` (bank rows) of the failed
         states ``td [R]``: ``reference_frame="failed"`` encodes each reference translated by
-        ``delta = p_0(s_t) - p_0(s~_t)`` (``frame.translate_window``), ``"absolute"`` gathers the bank's."""
+        ``delta = p_0(s_t) - p_0(s~_t)`` (``frame.translate_window``), ``"object"`` by the delta of the object
+        nearest the failed hand (``frame.object_delta``), ``"absolute"`` gathers the bank's."""
         bank = self._bank_on(td.device)
         if self.cfg.reference_frame == "absolute":
             return bank.select(keys.CONTEXT, keys.CONTEXT_MASK)[ref]
@@ -352,18 +354,18 @@ class DGACTransform(Transform):
 
     def reference_window(self, td: TensorDictBase, ref: Tensor) -> TensorDictBase:
         """The bank's encoder keys of ``ref [R]`` in the frame of the failed states ``td [R]``
-        (``reference_frame="failed"`` only)."""
+        (``reference_frame`` "failed" or "object")."""
         win = self._bank_on(td.device)[WINDOW][ref]
-        return F.translate_window(win, F.reference_delta(td[keys.WRIST], win[keys.WRIST]))
+        return F.translate_window(win, F.frame_delta(self.cfg.reference_frame, td, win))
 
     def reference_chunk(self, td: TensorDictBase, ref: Tensor) -> Tensor:
         """V2's correction: the references' ``action_chunk [R, H, 20]``, translated into the failed states'
-        frame with ``reference_frame="failed"``."""
+        frame of ``reference_frame`` ("failed" or "object")."""
         bank = self._bank_on(td.device)
         chunk = bank[keys.ACTION_CHUNK][ref]
         if self.cfg.reference_frame == "absolute":
             return chunk
-        delta = F.reference_delta(td[keys.WRIST], bank[WINDOW][keys.WRIST][ref])
+        delta = F.frame_delta(self.cfg.reference_frame, td, bank[WINDOW][ref])
         return F.translate_window(TensorDict({keys.ACTION_CHUNK: chunk}, batch_size=[len(ref)]), delta)[
             keys.ACTION_CHUNK]
 

@@ -51,6 +51,11 @@ class OracleStats:
         return d
 
 
+def chunk_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a, b [R, H, 20] -> [R]``: mean over the chunk of the distance (m) between hand 0's commanded positions."""
+    return (a[..., 0:3] - b[..., 0:3]).norm(dim=-1).mean(-1)
+
+
 def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "subgoal"):
     """The task's scripted expert (noise 0) set to the phase that ``RESUME_PHASE`` gives ``subgoal``; with
     ``resume="state"`` (needs ``obs``) a hand already above the object (``DESCEND_RADIUS``) descends."""
