@@ -48,6 +48,8 @@ def test_dgac_run_writes_results_report_and_resumes(pretrained, tmp_path):
     assert iter1["probe"]["states"] == 2 and set(iter1["probe"]["pair_accuracy"]) >= {"v_of_f", "v_of_real"}
     assert iter1["value_crossfit"]["folds"] == 2  # the cross-fitted V (value_folds=2, the default)
     assert "| final |" in (out / "report.md").read_text()
+    run_log = (out / "logs" / "run" / "csv" / "metrics.csv").read_text()  # the run on one global step (tests/test_run_log.py)
+    assert all(tag in run_log for tag in ("success/bc", "success/iter1_lo", "success/final", "dgac/repaired"))
     # a finished run resumes instantly with the same results; another configuration is refused
     again = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0", "profile.probe_states=2",
                      "workers=1")  # a setting that does not change results

@@ -186,7 +186,9 @@ def write_report(run: str | Path, results: dict) -> Path:
              if p.is_file()]
     lines += ["", "Settings: `stages.json` → `config`" + (f"; the command's config and overrides: {', '.join(hydra)}"
                                                            if hydra else "") + ".",
-              f"Training logs (TensorBoard, CSV) under each stage's `logs/`: `tensorboard --logdir {run}`."]
+              "The whole run on one global step (every training's losses end to end, each stage's success with its "
+              f"interval, rollouts, DGAC's counts): `tensorboard --logdir {run / 'logs' / 'run'}` (CSV: "
+              "`logs/run/csv/metrics.csv`); each training's own logs under its `logs/`."]
     path = run / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -29,6 +29,7 @@ from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve.iteration import run_iteration
 from dgacrl.improve.methods import get_method
 from dgacrl.improve.run_files import cache_lock, file_digest, read_json, write_json_atomic
+from dgacrl.improve.run_log import write_run_log
 from dgacrl.improve.policy_update import train_policy
 from dgacrl.improve.rollouts import make_policy, record
 from dgacrl.improve.run_setup import log, rollout_env as _rollout_env, run_env as _env  # noqa: F401
@@ -430,6 +431,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
         models, info = load_bundle(bc_bundle)
         ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, 1.0, "eval bc")
         stages.finish("bc", {**ev, "bundle": str(bc_bundle)})
+        write_run_log(out, stages.state["done"])
         log(f"BC policy: success {ev['successes']}/{ev['episodes']}")
     current = bc_bundle
     guidance = 1.0
@@ -452,6 +454,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
             ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, guidance, f"eval {name}")
             timings[name] = time.perf_counter() - t0
             stages.finish(name, {**ev, **result})
+            write_run_log(out, stages.state["done"])
             current = Path(result["bundle"])
             log(f"{name}: rollouts {result['rollouts']['successes']}/{result['rollouts']['episodes']} succeeded; "
                 f"policy now {ev['successes']}/{ev['episodes']}")
@@ -471,6 +474,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     from dgacrl.eval.report import verdict, write_report
 
     write_report(out, results)
+    write_run_log(out, stages.state["done"])
     lo, hi = final["ci95"]
     log(f"done: BC {results['stages']['bc']['success_rate']:.0%} -> final {final['success_rate']:.0%} "
         f"(95% CI {lo:.0%}-{hi:.0%}, {final['episodes']} eval episodes); {out / 'results.json'}")
