@@ -2,7 +2,8 @@
 
 Both play a bundle's policy (``make_policy_module`` / its step-by-step twin ``PolicyActor``) on the same
 evaluation seeds; the episode of a seed is the same on both paths (noise from the episode's seed), so the
-tool also checks that successes and lengths agree seed by seed. Goal: ratio >= 1.7 on 2 cores.
+tool also checks that successes and lengths agree seed by seed. Goal: ratio >= 1.7 on 2 cores. The same seeds
+in W independent forked copies of the loop give the machine's own ceiling (``machine_ratio``).
 The seeds run in ``--rounds`` consecutive parts, the two paths in turn (sequential first, then collectors
 first, ...), so a load that comes and goes on a shared machine weighs on both alike.
 
@@ -28,6 +29,29 @@ def sequential(env, actor, seeds: list[int]) -> list[tuple[bool, int]]:
     for s in seeds:
         info = run_episode(env, actor.act, s, reset=lambda s=s: actor.reset(s))
         out.append((bool(info[keys.SUCCESS]), int(info["steps"])))
+    return out
+
+
+def independent(gym_env, actor, seeds: list[int], processes: int) -> list[tuple[bool, int]]:
+    """The machine's own ceiling for W workers: the sequential loop in ``processes`` forked processes, each on
+    ``seeds[w::W]``, sharing nothing (no collector, no IPC but the results)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+
+    def work(w):
+        queue.put((w, sequential(gym_env, actor, seeds[w::processes])))
+
+    procs = [ctx.Process(target=work, args=(w,)) for w in range(processes)]
+    for p in procs:
+        p.start()
+    parts = dict(queue.get() for _ in procs)
+    for p in procs:
+        p.join()
+    out = [None] * len(seeds)
+    for w, part in parts.items():
+        out[w::processes] = part
     return out
 
 
@@ -67,15 +91,18 @@ def main() -> None:
 
     actor = PolicyActor(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
     policy = make_policy_module(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
-    loop, collected, t_loop, t_coll, cpu_loop, cpu_coll = [], [], 0.0, 0.0, 0.0, 0.0
+    loop, collected, alone, t_loop, t_coll, t_alone, cpu_loop, cpu_coll = [], [], [], 0.0, 0.0, 0.0, 0.0, 0.0
     for r in range(args.rounds):
         part = seeds[r * len(seeds) // args.rounds:(r + 1) * len(seeds) // args.rounds]
-        for path in (("loop", "coll") if r % 2 == 0 else ("coll", "loop")):
+        for path in (("loop", "coll", "alone") if r % 2 == 0 else ("alone", "coll", "loop")):
             t0, c0 = time.perf_counter(), os.times()
             if path == "loop":
                 loop += sequential(gym_env, actor, part)
                 t_loop += time.perf_counter() - t0
                 cpu_loop += _cpu(c0, os.times())
+            elif path == "alone":
+                alone += independent(gym_env, actor, part, args.workers)
+                t_alone += time.perf_counter() - t0
             else:
                 collected += collect_episodes(env, policy, part, workers=args.workers, frames=False)
                 t_coll += time.perf_counter() - t0
@@ -86,6 +113,10 @@ def main() -> None:
     result = {"task": args.task, "robot": args.robot, "episodes": args.episodes, "first_seed": args.seed,
               "guidance": guidance, "workers": args.workers, "rounds": args.rounds, "steps": steps,
               "sequential_s": round(t_loop, 1), "collectors_s": round(t_coll, 1), "ratio": round(t_loop / t_coll, 2),
+              # the same seeds in W independent forked loops: what the machine's W cores give at best
+              "independent_s": round(t_alone, 1), "machine_ratio": round(t_loop / t_alone, 2),
+              "collectors_vs_machine": round(t_alone / t_coll, 2),
+              "same_independent": [tuple(x) for x in alone] == loop,
               # CPU seconds this process and its workers used: on a machine other jobs share, wall time shows
               # the cores we got, CPU time what the work cost
               "sequential_cpu_s": round(cpu_loop, 1), "collectors_cpu_s": round(cpu_coll, 1),
