@@ -150,7 +150,9 @@ def main(argv=None) -> int:
     cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init=stored.get("policy_init", "pretrained"),
                   value_folds=stored.get("value_folds", 1), seed=cfg.seed if args.seed is None else args.seed,
                   demo_fraction=args.demo_fraction, repair_fraction=args.repair_fraction,
-                  trainer=replace(cfg.trainer, **parse_overrides(args.trainer_set)),
+                  # the run's own trainer settings where it recorded them (runs before they were: the defaults)
+                  trainer=replace(cfg.trainer, **{**(stored.get("settings") or {}).get("trainer", {}),
+                                                  **parse_overrides(args.trainer_set)}),
                   cfgrl=replace(cfg.cfgrl, **parse_overrides(args.cfgrl_set)))
     cfg.validate()
     labels_path = run / f"iter{k}" / "labels.pt"

@@ -94,6 +94,12 @@ class ExpertSuccessConfig:
         return self
 
 
+#: ``dgacrl improve``'s ``trainer.ema_decay``: its policy stages (BC, every extraction) end with the EMA of their
+#: weights, with the decay warm-up (docs/deviations.md: it removed a 9-point training-seed spread at 3,000 steps
+#: and matches the last iterate at 1,000)
+LOOP_EMA_DECAY = 0.999
+
+
 @dataclass
 class TrainerSchema:
     max_steps: int = 1500
@@ -113,9 +119,10 @@ class TrainerSchema:
     devices: int = 1
     num_nodes: int = 1
     accelerator: str = "auto"  # "cpu" forces CPU processes even where a GPU is present
-    #: Exponential moving average of the weights (Lightning's EMAWeightAveraging), the weights a stage ends with;
-    #: None: the last iterate (the paper names no averaging). The loop averages its policy stages only. Measured
-    #: (docs/results.md): 0.999 removes the training-seed noise of 3,000-step stages and lags 1,000-step ones.
+    #: Exponential moving average of the weights (Lightning's weight averaging), the weights a stage ends with;
+    #: None: the last iterate (the paper names no averaging; pretraining's default). ``dgacrl improve`` sets
+    #: LOOP_EMA_DECAY and averages its policy stages only. Measured (docs/results.md): 0.999 removes the
+    #: training-seed noise of 3,000-step stages; without the warm-up below it lags 1,000-step ones.
     ema_decay: float | None = None
     #: ramp the average's decay up as min(ema_decay, (1 + n) / (10 + n)) after n updates (TensorFlow's
     #: ExponentialMovingAverage ``num_updates``), so a short stage's average does not keep its first iterates
@@ -458,7 +465,8 @@ class ImproveConfig:
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
     awr: AWRSchema = field(default_factory=AWRSchema)
-    trainer: TrainerSchema = field(default_factory=TrainerSchema)  # max_steps: set per stage by the profile
+    #: max_steps: set per stage by the profile; the policy stages (BC, extractions) end with the weights' EMA
+    trainer: TrainerSchema = field(default_factory=lambda: TrainerSchema(ema_decay=LOOP_EMA_DECAY))
     model: Any = None
     #: the human-video corpus of the pretraining stage: "TASK[:WEIGHT]" entries as in ``record-human``'s
     #: ``mixture`` (``[all]``: every task with a hand expert, i.e. Box, its atomic interactions and the six
