@@ -293,3 +293,11 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert d["own_to_expert_all_cm"] >= 0
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")
+    # tools/ema_warmup_check.py: BC from the pretrained bundle on the run's demos, averaged, on tuning seeds
+    import tools.ema_warmup_check as ema
+
+    check = tmp_path / "ema.json"
+    assert ema.main([str(out), "--pretrained", str(pretrained), "--steps", "3", "--episodes", "1",
+                     "--json", str(check)]) == 0
+    res = json.loads(check.read_text())
+    assert res["ema_decay"] == 0.999 and res["ema_warmup"] and res["episodes"] == 1 and res["first_seed"] >= TUNE_SEED_BASE
