@@ -37,6 +37,7 @@ def test_expert_chunks_at_restored_states(failed):  # noqa: F811
     pairs = [(1, 3), (0, 0), (0, 5), (0, last), (0, last - 2)]  # out of order; a terminal frame; an end inside
     index = torch.tensor([int(windows.ep_start[e]) + t for e, t in pairs])
     relabels, stats = expert_corrections(env, windows, index)
+    assert windows.frame_step[index].tolist() == [t for _, t in pairs]
     assert relabels["action_chunk"].shape == (len(pairs), H, 20)
     assert relabels["repaired"].tolist() == [True, True, True, False, True]  # the terminal frame has no chunk
     assert stats.corrected == 4 and stats.states == 5
@@ -104,3 +105,7 @@ def test_state_resume_descends_from_above_the_object(failed):  # noqa: F811
     assert names(resume_expert(env, 1, near, "state")) == "transport"
     with pytest.raises(ValueError, match="resume"):
         resume_expert(env, 0, obs, "phase")
+    from dgacrl.experts import make_expert
+
+    with pytest.raises(ValueError, match="no phase 'fly'"):
+        make_expert(env).start_at("fly")

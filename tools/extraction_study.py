@@ -85,13 +85,14 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
 def main(argv=None) -> int:
     from dgacrl.config import ProfileSchema
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
-    from dgacrl.improve.iteration import crossfit_values, extraction_labels, repair_failed_states
+    from dgacrl.improve.iteration import crossfit_values, extraction_labels, failed_frames, repair_failed_states
     from dgacrl.eval.probe import load_iteration
     from dgacrl.improve.loop import read_run
     from dgacrl.improve.methods import extraction_steps, get_method
+    from dgacrl.improve.oracle import chunk_distance, expert_corrections
     from dgacrl.improve.policy_update import extraction_indicator, extraction_sampling, mixture_weights, train_policy
     from dgacrl.improve.rollouts import make_policy, record
-    from dgacrl.improve.run_setup import rollout_env, task_instruction
+    from dgacrl.improve.run_setup import rollout_env, run_env, task_instruction
     from dgacrl.seeds import TUNE_SEED_BASE
     from dgacrl.train.bundle import load_bundle
 
@@ -188,43 +189,31 @@ def main(argv=None) -> int:
         relabels, repair_stats = repair_failed_states(cfg, get_method(args.repair_method), models, all_set, None, info,
                                                       guidance_start, crossfit)
         print(f"DGAC: {repair_stats}", flush=True)
-    if args.oracle is not None:
-        from dgacrl.improve.oracle import expert_corrections
-        from dgacrl.improve.run_setup import run_env
-
-        states = relabels["index"]
-        if args.oracle_stride is not None:
-            step = torch.arange(len(all_set)) - all_set.ep_start[all_set.frame_episode]
-            last = step == all_set.ep_len[all_set.frame_episode] - 1
-            states = torch.nonzero(~all_set.ep_success[all_set.frame_episode] & ~last
-                                   & (step % args.oracle_stride == 0)).squeeze(-1)
+    def expert_at(states, **kwargs):  # improve/oracle.expert_corrections in a fresh env of the run
         env = run_env(cfg, info)
         try:
-            relabels, oracle_stats = expert_corrections(env, all_set, states,
-                                                              resume=args.oracle_resume)
+            return expert_corrections(env, all_set, states, **kwargs)
         finally:
             env.close()
+
+    if args.oracle is not None:
+        states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
+        relabels, oracle_stats = expert_at(states, resume=args.oracle_resume)
         if args.oracle == "expert-recovered":
             relabels["repaired"] = relabels["repaired"] & relabels["recovered"]
         if args.oracle_before is not None:
-            step = relabels["index"] - all_set.ep_start[all_set.frame_episode[relabels["index"]]]
-            relabels["repaired"] = relabels["repaired"] & (step < args.oracle_before)
+            relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.oracle_before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume,
                         "before": args.oracle_before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
     oracle_distance = None
     if args.compare_oracle and len(relabels["index"]):
-        from dgacrl.improve.oracle import chunk_distance, expert_corrections
-        from dgacrl.improve.run_setup import run_env
-
-        env = run_env(cfg, info)
-        try:
-            expert = expert_corrections(env, all_set, relabels["index"], to_end=False, resume="state")[0]
-        finally:
-            env.close()
+        # the expert resumed as the demos would be; the oracle's own chunks when it just made them that way
+        expert = relabels["action_chunk"] if args.oracle is not None and args.oracle_resume == "state" else \
+            expert_at(relabels["index"], to_end=False, resume="state")[0]["action_chunk"]
         own = all_set.__getitems__(relabels["index"])[keys.ACTION_CHUNK]
         rep = relabels["repaired"]
-        d_rep, d_own = chunk_distance(relabels["action_chunk"], expert["action_chunk"]), chunk_distance(own, expert["action_chunk"])
+        d_rep, d_own = chunk_distance(relabels["action_chunk"], expert), chunk_distance(own, expert)
         oracle_distance = {"repaired_states": int(rep.sum()),
                            "repair_to_expert_cm": 100 * float(d_rep[rep].mean()) if rep.any() else None,
                            "own_to_expert_cm": 100 * float(d_own[rep].mean()) if rep.any() else None,

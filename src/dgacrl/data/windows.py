@@ -82,6 +82,8 @@ class EpisodeWindows(Dataset):
         self.ep_instruction = torch.tensor(instr)
         self.ep_success = torch.tensor(success)
         self.frame_episode = torch.repeat_interleave(torch.arange(len(lengths)), self.ep_len)
+        #: [N] each window's step t within its episode
+        self.frame_step = torch.arange(offset) - self.ep_start[self.frame_episode]
         self.metas = [m for _, m in loaded]
 
     def __len__(self) -> int:

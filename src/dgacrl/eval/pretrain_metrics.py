@@ -113,7 +113,7 @@ def value_metrics(value, ds: EpisodeWindows, late_fraction: float = 0.2, batch_s
     Spearman correlation of V with t/T over the frames of successful episodes."""
     V = torch.cat([value(ds.__getitems__(i)) for i in torch.arange(len(ds)).split(batch_size)]).cpu().numpy()
     ep = ds.frame_episode.numpy()
-    t = (torch.arange(len(ds)) - ds.ep_start[ds.frame_episode]).numpy()
+    t = ds.frame_step.numpy()
     T = ds.ep_len[ds.frame_episode].numpy()
     late = t >= (1 - late_fraction) * (T - 1)
     succ = ds.ep_success.numpy()[ep]

@@ -108,6 +108,15 @@ class WaypointExpert:
             pos, yaw = self._offsets[self.phase]
             self._offsets[self.phase] = (pos + np.asarray(offset, dtype=np.float64), yaw)
 
+    def start_at(self, phase: str) -> None:
+        """Go to the phase named ``phase`` now (resuming the expert in the middle of a task); ``ValueError`` if
+        it has no such phase."""
+        names = [p.name for p in self.phases]
+        if phase not in names:
+            raise ValueError(f"no phase {phase!r}; the phases are {names}")
+        self.phase = names.index(phase)
+        self._steps_in_phase = 0
+
     def advance(self) -> None:
         """End the current phase now (the next ``act`` runs the next phase)."""
         if not self.done:

@@ -436,7 +436,7 @@ def advantage_table(value: ValueFn, success: EpisodeWindows, fail: EpisodeWindow
             keys.ADVANTAGE: window_advantages(value, ds, batch_size=batch_size),
             keys.SPLIT: torch.full((len(ds),), SPLIT_ID[split]),
             keys.EPISODE: ids[ds.frame_episode],
-            keys.STEP: torch.arange(len(ds)) - ds.ep_start[ds.frame_episode],
+            keys.STEP: ds.frame_step,
             keys.REPAIRED: torch.zeros(len(ds), dtype=torch.bool),
         }, batch_size=[len(ds)]))
     if repairs is not None and repairs.batch_size[0]:

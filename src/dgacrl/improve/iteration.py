@@ -66,6 +66,14 @@ def finetune_dynamics_value(cfg, models, info, all_set: EpisodeWindows, out: Pat
         trainer_settings(cfg), seed=cfg.seed)
 
 
+def failed_frames(all_set: EpisodeWindows, stride: int) -> torch.Tensor:
+    """Global indices ``[F]`` of every ``stride``-th frame of the failed episodes of ``all_set``, without their
+    terminal frames (a terminal frame's chunk is never played): the states DGAC repairs."""
+    step = all_set.frame_step
+    last = step == all_set.ep_len[all_set.frame_episode] - 1
+    return torch.nonzero(~all_set.ep_success[all_set.frame_episode] & ~last & (step % stride == 0)).squeeze(-1)
+
+
 def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, store, info: dict | None = None,
                          guidance: float = 1.0, crossfit: CrossFitValue | None = None) -> tuple[dict, dict]:
     """DGAC over the failed windows (every ``repair_stride``-th frame), D_succ windows as references.
@@ -83,9 +91,7 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     from dgacrl.dgac import DGACConfig, DGACTransform
 
     succ_frames = all_set.ep_success[all_set.frame_episode]
-    step = torch.arange(len(all_set)) - all_set.ep_start[all_set.frame_episode]
-    last = step == all_set.ep_len[all_set.frame_episode] - 1  # the terminal frame: its chunk is never played
-    failed = torch.nonzero(~succ_frames & ~last & (step % cfg.profile.repair_stride == 0)).squeeze(-1)
+    failed = failed_frames(all_set, cfg.profile.repair_stride)
     reference = torch.nonzero(succ_frames).squeeze(-1)
     empty = {"index": failed[:0], "action_chunk": torch.zeros(0), "repaired": torch.zeros(0, dtype=torch.bool),
              "value_gain": torch.zeros(0)}

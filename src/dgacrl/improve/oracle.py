@@ -70,16 +70,15 @@ def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "sub
         raise ValueError(f"The expert oracle knows where to resume the {sorted(RESUME_PHASE)} experts only, not "
                          f"{task.name!r}: add its subgoal -> phase names to RESUME_PHASE (dgacrl/improve/oracle.py).")
     expert = make_expert(env, noise=0.0, seed=0)
-    names = [p.name for p in expert.phases]
     phase = RESUME_PHASE[task.name][min(int(subgoal), len(RESUME_PHASE[task.name]) - 1)]
     if resume == "state" and phase == "approach":
-        approach = expert.phases[names.index("approach")]
+        approach = next(p for p in expert.phases if p.name == "approach")
         hover, _, _ = approach.waypoint(obs)
         hand = np.asarray(obs[keys.WRIST][:3], dtype=np.float64)
         obj, _ = token_pose(obs, 0)
         if np.linalg.norm(hand[:2] - obj[:2]) < DESCEND_RADIUS and hand[2] < hover[2] + approach.tol:
             phase = "descend"
-    expert.phase = names.index(phase)
+    expert.start_at(phase)
     return expert
 
 
@@ -98,8 +97,7 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
     t0 = time.perf_counter()
     horizon = all_set.cfg.chunk
     base = env.unwrapped
-    ep_of = all_set.frame_episode[index]
-    step_of = index - all_set.ep_start[ep_of]
+    ep_of, step_of = all_set.frame_episode[index], all_set.frame_step[index]
     order = sorted(range(len(index)), key=lambda r: (int(ep_of[r]), int(step_of[r])))  # one replay per episode
     chunks = torch.zeros(len(index), horizon, 20)
     repaired = torch.zeros(len(index), dtype=torch.bool)
