@@ -68,3 +68,25 @@ def test_help_lists_the_commands(capsys):
     out = capsys.readouterr().out
     for cmd in ("demo", "record-human", "pretrain", "improve", "eval", "probe", "--help"):
         assert cmd in out, cmd
+
+
+def test_messages_go_to_the_console_and_the_run_directory_log(tmp_path, capsys):
+    """The package logs (``logging``, one logger per module): under Hydra the console shows each message as it is
+    and RUN_DIR/COMMAND.log keeps it with time, logger and level (before: ``print``, an empty ``cli.log``)."""
+    main(["demo", "episodes=1", "embodiments=[hand]", "video=false", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    out = capsys.readouterr().out
+    assert "[demo] expert on box/hand: success" in out.splitlines()[-1]
+    log = (tmp_path / "h" / "demo.log").read_text()
+    assert "[dgacrl.eval.expert_jobs][INFO] - [demo] expert on box/hand: success" in log
+
+
+def test_the_package_prints_only_command_output():
+    """``print`` is left only where it is the command's output (``dgacrl help``, expert-success's table)."""
+    import ast
+    import pathlib
+
+    src = pathlib.Path(ROOT) / "src" / "dgacrl"
+    prints = sorted(f"{path.relative_to(src)}" for path in src.rglob("*.py")
+                    for node in ast.walk(ast.parse(path.read_text()))
+                    if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "print")
+    assert prints == ["cli.py"] + ["eval/expert_jobs.py"] * 3, prints

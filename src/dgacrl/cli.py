@@ -13,6 +13,7 @@ Commands (each a Hydra config in ``dgacrl/conf/``; ``dgacrl help`` prints this l
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from collections.abc import Callable
@@ -20,6 +21,21 @@ from dataclasses import dataclass
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
+
+logger = logging.getLogger(__name__)
+
+# Hydra's job logging for every command (``hydra/job_logging=dgacrl``): the console shows the messages as they are
+# (``[improve] ...``); RUN_DIR/COMMAND.log (``improve.log``, ...) keeps them with time, logger and level.
+JOB_LOGGING = {
+    "version": 1,
+    "formatters": {"console": {"format": "%(message)s"},
+                   "file": {"format": "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"}},
+    "handlers": {"console": {"class": "logging.StreamHandler", "formatter": "console", "stream": "ext://sys.stdout"},
+                 "file": {"class": "logging.FileHandler", "formatter": "file",
+                          "filename": "${hydra.runtime.output_dir}/${hydra.job.config_name}.log"}},
+    "root": {"level": "INFO", "handlers": ["console", "file"]},
+    "disable_existing_loggers": False,
+}
 
 
 @dataclass(frozen=True)
@@ -76,6 +92,14 @@ def to_typed(cfg: DictConfig, schema: type):
     return obj
 
 
+def register_job_logging() -> None:
+    """``JOB_LOGGING`` as the Hydra config ``hydra/job_logging=dgacrl`` (chosen by ``main`` unless the command line
+    picks another, e.g. ``hydra/job_logging=default`` for Hydra's own format on the console too)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(group="hydra/job_logging", name="dgacrl", node=JOB_LOGGING, provider="dgacrl")
+
+
 def main(argv: list[str] | None = None) -> None:
     import torch
 
@@ -84,14 +108,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(int(os.environ.get("DGACRL_THREADS", "1")))
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = _commands()
-    if argv[:1] in (["help"], ["--help"], ["-h"]):
+    if argv[:1] in (["help"], ["--help"], ["-h"]):  # the command's output itself: stdout, not a log message
         print(__doc__.strip() + "\n\n`dgacrl COMMAND --help` lists a command's settings (Hydra); README.md, docs/.")
         return
-    if not argv:
-        print("dgacrl: no command given, running the README's main job `dgacrl improve` on its defaults: Box on the "
-              "Franka, quick profile (record human videos, pretrain, adapt, BC on 25 demos, 2 DGAC iterations, "
-              "evaluation), about 13-15 minutes on 2 CPU cores, results in outputs/DATE/TIME/. `dgacrl help` "
-              "lists the commands.", flush=True)
+    no_command = not argv
     name = "improve"
     if argv and not argv[0].startswith("-") and "=" not in argv[0]:
         name = argv.pop(0)
@@ -99,13 +119,21 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"dgacrl: unknown command {name!r}; choose one of {', '.join(commands)}.")
     cmd = commands[name]
     register_configs()
+    register_job_logging()
 
     def _run(cfg: DictConfig) -> None:
+        if no_command:
+            logger.info("dgacrl: no command given, running the README's main job `dgacrl improve` on its defaults: Box "
+                        "on the Franka, quick profile (record human videos, pretrain, adapt, BC on 25 demos, 2 DGAC "
+                        "iterations, evaluation), about 13-15 minutes on 2 CPU cores, results in outputs/DATE/TIME/. "
+                        "`dgacrl help` lists the commands.")
         try:
             cmd.run(to_typed(cfg, cmd.schema))
         except (ValueError, FileNotFoundError) as err:  # config / input errors: say what to change, no traceback
             raise SystemExit(f"dgacrl {name}: {err}") from None
 
+    if not any(a.startswith(("hydra/job_logging=", "+hydra/job_logging=")) for a in argv):
+        argv = [*argv, "hydra/job_logging=dgacrl"]  # last: argparse takes the overrides after flags like -m
     sys.argv = [f"dgacrl {name}", *argv]
     hydra.main(config_path=conf_dir(), config_name=cmd.config_name, version_base="1.3")(_run)()
 

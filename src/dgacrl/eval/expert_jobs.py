@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 
 from tqdm import tqdm
 
 from dgacrl.config import DemoConfig, ExpertSuccessConfig
 from dgacrl.eval.rollout import RolloutStats, evaluate, run_episode, write_video
+
+logger = logging.getLogger(__name__)
 
 
 def _evaluate_expert(task: str, embodiment: str, noise: float, episodes: int, seed: int,
@@ -42,8 +45,8 @@ def run_demo(cfg: DemoConfig) -> dict:
         stats = _evaluate_expert(cfg.task, emb, cfg.noise, cfg.episodes, cfg.seed, f"{cfg.task}/{emb}")
         results[emb] = stats.as_dict()
         lo, hi = stats.ci95
-        print(f"[demo] expert on {cfg.task}/{emb}: success {stats.successes}/{stats.episodes} = "
-              f"{stats.success_rate:.0%} (95% CI {lo:.0%}-{hi:.0%})", flush=True)
+        logger.info(f"[demo] expert on {cfg.task}/{emb}: success {stats.successes}/{stats.episodes} = "
+                    f"{stats.success_rate:.0%} (95% CI {lo:.0%}-{hi:.0%})")
         if cfg.video:
             env = make_env(cfg.task, emb)
             expert = make_expert(env, noise=cfg.noise, seed=cfg.seed)
@@ -52,7 +55,7 @@ def run_demo(cfg: DemoConfig) -> dict:
             path = write_video(frames, os.path.join(cfg.out, f"rollout_{cfg.task}_{emb}.gif"))
             env.close()
             results[emb]["video"] = path
-            print(f"[demo] video: {path}", flush=True)
+            logger.info(f"[demo] video: {path}")
     with open(os.path.join(cfg.out, "demo.json"), "w") as f:
         json.dump({"task": cfg.task, "noise": cfg.noise, "results": results}, f, indent=2)
     return results
@@ -60,7 +63,7 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 def run_expert_success(cfg: ExpertSuccessConfig) -> dict:
     """Success table ((task, embodiment) × noise); printed and written to ``out/expert_success.json``
-    as ``table[task][embodiment][noise]``."""
+    as ``table[task][embodiment][noise]`` (the table is the command's output: stdout, not a log message)."""
     cfg.validate()
     os.makedirs(cfg.out, exist_ok=True)
     table: dict[str, dict[str, dict[str, dict]]] = {}

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -49,6 +50,8 @@ from dgacrl.dgac import DGACConfig, DGACTransform
 from dgacrl.dgac import candidates as C
 from dgacrl.geometry import CLOSURE, HAND_DIM, NUM_HANDS, POS
 from dgacrl.world_state import effector_point_count
+
+logger = logging.getLogger(__name__)
 
 #: kinds of the probe's candidate chunks, in the order ``probe_chunks`` lays them out
 KINDS = ("executed", "offset", "closure", "dgac")
@@ -711,7 +714,7 @@ def _worker(w: int) -> tuple[list[StateRecord], int]:
 
 def run_probe(setup: ProbeSetup, states: int = 100, candidates: int = 8, per_episode: int = 5,
               seed: int = 5_000_000, workers: int = 1,
-              log: Callable[[str], None] | None = print,
+              log: Callable[[str], None] | None = logger.info,
               keep_states: bool = False) -> tuple[ProbeResult, list[StateRecord]]:
     """Probe ``states`` states (``per_episode`` drawn per rollout, episodes on seeds ``seed``..) with
     ``candidates`` chunks each; returns the figures and the per-state records (sorted by episode, step).
@@ -833,8 +836,8 @@ def run_probe_command(cfg) -> ProbeResult:
         setup.env.close()
     path = write_result(result, cfg.out or default_out)
     if cfg.dump is not None:
-        print(f"[probe] per-state records: {write_dump(records, cfg.dump, result.settings)}", flush=True)
+        logger.info(f"[probe] per-state records: {write_dump(records, cfg.dump, result.settings)}")
     for line in result.lines():
-        print(f"[probe] {line}")
-    print(f"[probe] {result.seconds:.0f} s; {path}", flush=True)
+        logger.info(f"[probe] {line}")
+    logger.info(f"[probe] {result.seconds:.0f} s; {path}")
     return result

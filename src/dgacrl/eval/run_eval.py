@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 from dgacrl.config import EvalConfig
 from dgacrl.improve.run_files import read_json
+
+logger = logging.getLogger(__name__)
 
 
 def run_eval(cfg: EvalConfig) -> dict:
@@ -32,7 +35,7 @@ def run_eval(cfg: EvalConfig) -> dict:
            "execute": results.get("execute")}
     (run / f"eval_{cfg.seed}.json").write_text(json.dumps(out, indent=2))
     lo, hi = ev["ci95"]
-    print(f"[eval] {results['method']} on {results['task']}/{results['robot']}: success {ev['successes']}/"
-          f"{ev['episodes']} = {ev['success_rate']:.0%} (95% CI {lo:.0%}-{hi:.0%}); seeds {cfg.seed}.."
-          f"{cfg.seed + cfg.episodes - 1}; {run / f'eval_{cfg.seed}.json'}", flush=True)
+    logger.info(f"[eval] {results['method']} on {results['task']}/{results['robot']}: success {ev['successes']}/"
+                f"{ev['episodes']} = {ev['success_rate']:.0%} (95% CI {lo:.0%}-{hi:.0%}); seeds {cfg.seed}.."
+                f"{cfg.seed + cfg.episodes - 1}; {run / f'eval_{cfg.seed}.json'}")
     return out

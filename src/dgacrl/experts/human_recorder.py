@@ -24,6 +24,7 @@ go or resumed in pieces is the same corpus.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -36,6 +37,8 @@ from dgacrl.data.episode import EPISODE_PREFIX, META_FILE, episode_from_frames, 
 from dgacrl.eval.collect import CollectedEpisode
 from dgacrl.experts.variation import EVENTS, VariedExpert, total_counts
 from dgacrl.experts.waypoints import Phase, WaypointExpert
+
+logger = logging.getLogger(__name__)
 
 SOURCE = "sim_human"
 EMBODIMENT = "hand"
@@ -267,18 +270,18 @@ def record_corpus(cfg: RecordHumanConfig, progress: bool = True) -> dict:
 
 
 def run_record_human(cfg: RecordHumanConfig) -> dict:
-    """``dgacrl record-human``: record, then print the summary."""
+    """``dgacrl record-human``: record, then log the summary."""
     s = record_corpus(cfg)
     run = s["run"]
-    print(f"[record-human] wrote {run['written']} episodes ({run['first_index']}.."
-          f"{run['first_index'] + run['written'] - 1}) to {cfg.out} in {run['seconds']:.1f} s "
-          f"({run['episodes_per_s']:.2f} episodes/s); skipped {run['skipped_invalid']} invalid", flush=True)
-    print(f"[record-human] this run: success {run['successes']}/{run['written']}; corpus: {s['episodes']} "
-          f"episodes, success rate {s['success_rate']:.1%} (failures {s['failure_rate']:.1%})", flush=True)
+    logger.info(f"[record-human] wrote {run['written']} episodes ({run['first_index']}.."
+                f"{run['first_index'] + run['written'] - 1}) to {cfg.out} in {run['seconds']:.1f} s "
+                f"({run['episodes_per_s']:.2f} episodes/s); skipped {run['skipped_invalid']} invalid")
+    logger.info(f"[record-human] this run: success {run['successes']}/{run['written']}; corpus: {s['episodes']} "
+                f"episodes, success rate {s['success_rate']:.1%} (failures {s['failure_rate']:.1%})")
     for task, row in s["per_task"].items():
-        print(f"[record-human]   {task:<9} {row['episodes']:>5} episodes, {row['successes']:>5} successes", flush=True)
+        logger.info(f"[record-human]   {task:<9} {row['episodes']:>5} episodes, {row['successes']:>5} successes")
     var = s["variation"]
-    print("[record-human] action variation (events / episodes with one): " + ", ".join(
-        f"{ev} {var['events'][ev]}/{var['episodes'][ev]}" for ev in EVENTS), flush=True)
-    print(f"[record-human] summary: {Path(cfg.out) / 'corpus.json'}", flush=True)
+    logger.info("[record-human] action variation (events / episodes with one): " + ", ".join(
+        f"{ev} {var['events'][ev]}/{var['episodes'][ev]}" for ev in EVENTS))
+    logger.info(f"[record-human] summary: {Path(cfg.out) / 'corpus.json'}")
     return s

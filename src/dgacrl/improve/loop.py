@@ -17,6 +17,7 @@ Every stage writes its artifacts under ``out`` and is skipped when they exist, s
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import asdict, replace
@@ -251,7 +252,7 @@ def usable_cached(bundle: Path) -> bool:
     except BundleError as err:
         aside = bundle.with_name(bundle.name + ".unreadable")
         os.replace(bundle, aside)
-        log(f"WARNING: the cached {bundle} is unreadable ({err}); moved to {aside}, rebuilding it")
+        log(f"WARNING: the cached {bundle} is unreadable ({err}); moved to {aside}, rebuilding it", logging.WARNING)
         return False
 
 

@@ -3,14 +3,19 @@ settings and its log line (shared by ``improve/loop.py``, ``improve/iteration.py
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 from dgacrl.config import ImproveConfig, TrainerSchema
 from dgacrl.eval.collect import RolloutEnv
 
+logger = logging.getLogger(__name__)
 
-def log(msg: str) -> None:
-    print(f"[improve] {msg}", flush=True)
+
+def log(msg: str, level: int = logging.INFO) -> None:
+    """The pipeline's log line ``[improve] msg`` (``logging``; under ``dgacrl improve`` Hydra shows it on the console
+    and keeps it in RUN_DIR/improve.log). ``stacklevel=2``: the record names the caller's function and line."""
+    logger.log(level, f"[improve] {msg}", stacklevel=2)
 
 
 def run_env(cfg: ImproveConfig, info: dict | None):

@@ -7,6 +7,7 @@ an interrupted run resumes from it), CSV + TensorBoard logs under ``out/logs`` a
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import asdict
@@ -21,6 +22,8 @@ from dgacrl.train.bundle import save_bundle
 from dgacrl.train.fit import make_trainer
 from dgacrl.train.factory import build_models, fit_on_dataset, models_config, window_config
 from dgacrl.train.module import JointModule, LossWeights, OptimConfig
+
+logger = logging.getLogger(__name__)
 
 
 class ThroughputMeter(Callback):
@@ -63,13 +66,13 @@ def run_pretrain(cfg: PretrainConfig) -> dict:
     last = os.path.join(cfg.out, "checkpoints", "last.ckpt")
     resume = last if os.path.isfile(last) else None
     if resume:
-        print(f"[pretrain] resuming from {resume}", flush=True)
+        logger.info(f"[pretrain] resuming from {resume}")
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=resume)
     train_s = time.perf_counter() - t0
     bundle = save_bundle(os.path.join(cfg.out, "models.pt"), models, mc, window, dm.vocab,
                          extra={"stage": "pretrain", "steps": int(trainer.global_step)})
-    print(f"[pretrain] {trainer.global_step} steps in {train_s:.0f} s; bundle: {bundle}", flush=True)
+    logger.info(f"[pretrain] {trainer.global_step} steps in {train_s:.0f} s; bundle: {bundle}")
 
     for m in (policy, dynamics, value):
         m.eval()
@@ -80,19 +83,19 @@ def run_pretrain(cfg: PretrainConfig) -> dict:
 
         baseline = fit_per_object_baseline(dm.train_set, steps=cfg.metrics.per_object_baseline_steps,
                                            seed=cfg.seed, threads=None, log=fits)
-        print(f"[pretrain] per-object baseline: {fits[0].steps} steps in {fits[0].seconds:.0f} s", flush=True)
+        logger.info(f"[pretrain] per-object baseline: {fits[0].steps} steps in {fits[0].seconds:.0f} s")
     metrics = {"dynamics": dynamics_metrics(dynamics, eval_set, max_windows=cfg.metrics.dynamics_windows,
                                             seed=cfg.seed, baseline=baseline),
                "value": value_metrics(value, eval_set)}
-    print(f"[pretrain] dynamics: {json.dumps(metrics['dynamics'])}", flush=True)
-    print(f"[pretrain] value: {json.dumps(metrics['value'])}", flush=True)
+    logger.info(f"[pretrain] dynamics: {json.dumps(metrics['dynamics'])}")
+    logger.info(f"[pretrain] value: {json.dumps(metrics['value'])}")
     if cfg.metrics.policy_episodes > 0:
         instruction = _instruction_for(cfg.metrics.policy_task, dm.vocab)
         mean_action = dm.train_set.action_stats()[0].numpy()
         metrics["policy"] = policy_metrics(policy, window, dm.vocab.id(instruction), mean_action,
                                            task=cfg.metrics.policy_task, embodiment=cfg.metrics.policy_embodiment,
                                            episodes=cfg.metrics.policy_episodes, seed=cfg.metrics.first_eval_seed)
-        print(f"[pretrain] policy: {json.dumps(metrics['policy'])}", flush=True)
+        logger.info(f"[pretrain] policy: {json.dumps(metrics['policy'])}")
     metrics["throughput"] = {"joint_train_samples_per_s": meter.samples_per_s, "train_seconds": train_s,
                              "steps": int(trainer.global_step), "batch_size": cfg.trainer.batch_size}
     metrics["data"] = {"train_episodes": dm.train_set.num_episodes,
