@@ -324,3 +324,48 @@ def test_reopen_with_another_capacity(tmp_path):
         assert store.num_frames("success") == 21
     with ExperienceStore.open(root, FP) as store:  # the grown capacity is kept
         assert store.counts() == {"success": 3, "fail": 2, "repair": 0}
+
+
+def test_remove_episodes_of_later_iterations(tmp_path, monkeypatch):
+    """``remove_episodes`` (what ``dgacrl improve redo=iterK`` drops): the store equals one that never held them,
+    byte for byte, after a reopen; a crash while committing leaves the store as it was."""
+    root, ref_root = tmp_path / "s", tmp_path / "ref"
+    demo, f1 = synthetic_episode(6, True, 0, "demo"), synthetic_episode(5, False, 1, "rollout_iter1")
+    later = [synthetic_episode(7, True, 2, "rollout_iter2"), synthetic_episode(4, False, 3, "rollout_iter2"),
+             synthetic_episode(3, False, 4, "rollout_iter3")]
+    with _store(root) as store:
+        for td, meta in [demo, f1, *later]:
+            store.add_episode(td, meta)
+        store.add_repairs(_repairs(store))  # windows of f1 (kept)
+        store.add_repairs(_repairs(store, episode=store.records("fail")[1][keys.EPISODE]))  # of iter2 (removed)
+        assert store.counts()["repair"] == 6
+        before = (root / "store.json").read_text()
+        real_replace = os.replace
+
+        def crash_on_commit(src, dst):
+            if os.path.basename(dst) == "store.json":
+                raise OSError("simulated crash")
+            real_replace(src, dst)
+
+        monkeypatch.setattr(experience.os, "replace", crash_on_commit)
+        with pytest.raises(OSError, match="simulated crash"):
+            store.remove_episodes({"rollout_iter2", "rollout_iter3"})
+        monkeypatch.undo()
+        assert (root / "store.json").read_text() == before and store.counts() == {"success": 2, "fail": 3, "repair": 6}
+        assert store.remove_episodes(["rollout_iter2", "rollout_iter3"]) == 3
+        assert store.remove_episodes("rollout_iter9") == 0
+        assert store.counts() == {"success": 1, "fail": 1, "repair": 3}
+        store.add_episode(*synthetic_episode(5, True, 5, "rollout_iter2"))  # the redone iteration's rollout
+    with _store(ref_root) as ref:  # a store that never held the removed episodes
+        for td, meta in [demo, f1, synthetic_episode(5, True, 5, "rollout_iter2")]:
+            ref.add_episode(td, meta)
+        want = {s: ref.episodes(s) for s in ("success", "fail")}
+    with ExperienceStore.open(root, FP) as store:
+        assert [r[keys.EPISODE] for r in store.records()] == [0, 1, 2]  # the ids a fresh store gives
+        for split, eps in want.items():
+            got = store.episodes(split)
+            assert len(got) == len(eps)
+            for g, (td, meta) in zip(got, eps):
+                assert g[1] == meta
+                _assert_same_episode(g, (td, {k: v for k, v in meta.items() if k != keys.EPISODE}))
+        assert store.repairs()[keys.EPISODE].unique().tolist() == [1]

@@ -62,6 +62,39 @@ def test_dgac_run_writes_results_report_and_resumes(pretrained, tmp_path):
         _improve(pretrained, out, "awr", "profile.probe_states=2")
 
 
+def test_redo_a_stage_equals_a_fresh_run(pretrained, tmp_path):
+    """redo=iter1: the iteration and the final stage run again (their files kept in redone/1, the iteration's
+    rollouts dropped from the store) with the results of the fresh run; an interrupted redo is finished by the
+    next invocation; a stage the run does not have, or has not reached, is refused before any work."""
+    out, args = tmp_path / "run", ("dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    fresh = _improve(pretrained, out, "dgac", *args)
+    store_before = json.loads((out / "store" / "store.json").read_text())["counts"]
+    redone = _improve(pretrained, out, "dgac", *args, "redo=iter1")
+    deterministic = ("stages", "final", "eval_episodes", "policy_updates")
+    assert {k: redone[k] for k in deterministic} == {k: fresh[k] for k in deterministic}
+
+    def untimed(d):  # DGAC's counts without its timings
+        return {k: [untimed(x) for x in v] if isinstance(v, list) else v for k, v in d.items()
+                if "second" not in k and k != "corrections_per_s"}
+
+    assert untimed(redone["dgac"]) == untimed(fresh["dgac"]) and redone["dgac"]["failed_states"] > 0
+    assert (out / "redone" / "1" / "iter1" / "models.pt").is_file() and (out / "redone" / "1" / "results.json").is_file()
+    assert (out / "iter1" / "models.pt").is_file() and not (out / "redo.json").exists()
+    assert json.loads((out / "store" / "store.json").read_text())["counts"] == store_before  # no duplicate rollouts
+    log = (out / "hydra" / "improve.log").read_text()  # Hydra's job log holds the messages
+    assert "[improve] redo: iter1, final run again" in log and "[improve] redo: dropped 2 rollout episodes" in log
+    # a redo killed half-way (its record left) is finished by the next plain invocation
+    (out / "redo.json").write_text(json.dumps({"stages": ["final"], "aside": "redone/2"}))
+    again = _improve(pretrained, out, "dgac", *args)
+    assert again["final"] == fresh["final"] and (out / "redone" / "2" / "final_policy.pt").is_file()
+    assert not (out / "redo.json").exists()
+    with pytest.raises(SystemExit, match="redo='iter2' is not a stage of this run .*choose one of bc, iter1, final"):
+        _improve(pretrained, out, "dgac", *args, "redo=iter2")
+    with pytest.raises(SystemExit, match="nothing of bc or a later stage to redo"):
+        _improve(pretrained, tmp_path / "new", "dgac", *args, "redo=bc")
+    assert not (tmp_path / "new" / "stages.json").exists()
+
+
 @pytest.mark.parametrize("method", ["bc", "awr"])
 def test_baselines_share_the_loop(pretrained, tmp_path, method):
     res = _improve(pretrained, tmp_path / method, method)

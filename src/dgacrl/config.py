@@ -461,6 +461,9 @@ class ImproveConfig:
     threads: int = 1
     #: rollout / evaluation worker processes (one torch thread each); None: the usable cores (dgacrl/cores.py)
     workers: Any = None
+    #: redo=STAGE (bc, iter1, iter2, ..., final): run that finished stage and every later one of the run at ``out``
+    #: again (their files moved to out/redone/N, their rollouts dropped from the store; improve/loop.py ``redo``)
+    redo: str | None = None
     profile: ProfileSchema = field(default_factory=ProfileSchema)
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)

@@ -489,6 +489,79 @@ class ExperienceStore:
             n[r["store_split"]] += 1
         return {**n, REPAIR: len(self._buffers[REPAIR])}
 
+    def remove_episodes(self, sources: str | tuple | list | set, save: bool = True) -> int:
+        """Remove every episode whose ``source`` is in ``sources`` (e.g. ``rollout_iter2``, ``rollout_iter3``: what
+        ``dgacrl improve ... redo=iter2`` drops), with the repair windows of removed failed episodes; returns how
+        many episodes went. The kept episodes keep their order and ids; the next id continues after the largest
+        kept one, so episodes added again get the ids a store that never held the removed ones would give them.
+        Committed like every change (``save``): a crash leaves the store as it was before or after, never between;
+        an error while saving reloads the last committed store."""
+        self._check_open()
+        if self._dirty:
+            raise ExperienceStoreError(f"the store at {self.root} has uncommitted changes ({sorted(self._dirty)}); "
+                                       "save() them before removing episodes.")
+        sources = {sources} if isinstance(sources, str) else set(sources)
+        gone = [r for r in self._state["episodes"] if r.get("source") in sources]
+        if not gone:
+            return 0
+        gone_ids = {r[keys.EPISODE] for r in gone}
+        before = self._state
+        kept_records, buffers = [], {}
+        try:
+            for split in (SUCCESS, FAIL):
+                recs = [r for r in self._state["episodes"] if r["store_split"] == split]
+                if not any(r[keys.EPISODE] in gone_ids for r in recs):
+                    continue
+                storage = self._buffers[split].storage
+                parts = []
+                for r in recs:
+                    if r[keys.EPISODE] not in gone_ids:
+                        parts.append(storage[r["store_start"]: r["store_start"] + r["length"]].clone())
+                buffers[split] = torch.cat(parts) if parts else None  # in memory before the scratch is rebuilt
+            repair_keep = None
+            n_rep = len(self._buffers[REPAIR])
+            if n_rep:
+                rep = self._buffers[REPAIR].storage[:n_rep].clone()
+                keep = ~torch.isin(rep[keys.EPISODE].long(), torch.tensor(sorted(gone_ids), dtype=torch.long))
+                if not bool(keep.all()):
+                    repair_keep = rep[keep]
+            for r in self._state["episodes"]:
+                if r[keys.EPISODE] in gone_ids:
+                    continue
+                kept_records.append(dict(r))
+            for split in (SUCCESS, FAIL):  # the kept episodes' new first frames
+                start = 0
+                for r in kept_records:
+                    if r["store_split"] == split:
+                        if split in buffers:
+                            r["store_start"] = start
+                        start += r["length"]
+            for split, frames in buffers.items():
+                self._buffers[split] = self._make_buffer(split)
+                if frames is not None:
+                    self._buffers[split].extend(frames)
+                self._dirty.add(split)
+            state = {**self._state, "episodes": kept_records,
+                     "next_episode": max((r[keys.EPISODE] for r in kept_records), default=-1) + 1}
+            if repair_keep is not None:
+                self._buffers[REPAIR] = self._make_buffer(REPAIR)
+                if repair_keep.batch_size[0]:
+                    self._buffers[REPAIR].extend(repair_keep)
+                else:
+                    state["repair_keys"] = None
+                self._dirty.add(REPAIR)
+            self._state = state
+            if save:
+                self.save()
+        except BaseException:  # the object back to the committed store (before the change, or after it)
+            committed = json.loads((self.root / STORE_FILE).read_text())
+            self._state = before if committed["generation"] == before["generation"] else committed
+            self._dirty = set()
+            self._buffers = {s: self._make_buffer(s) for s in SPLITS}
+            self._load_snapshots()
+            raise
+        return len(gone)
+
     # --- D_repair --------------------------------------------------------------------------------------
     def add_repairs(self, td: TensorDictBase, save: bool = True) -> None:
         """Append DGAC's windows ``[B]`` (``REPAIR_KEYS`` at least; ``episode`` = the store id of a failed

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -169,7 +170,85 @@ def run_path(out: Path, stored: str) -> Path:
         return own
     raise FileNotFoundError(f"{Path(out) / 'stages.json'} refers to {p}, outside this run, and the run has no "
                             f"{p.parent.name}/{p.name} of its own: it was moved or copied from another directory "
-                            "without that stage. Remove the stage from stages.json to redo it, or use a new out=.")
+                            f"without that stage. Redo it with `dgacrl improve ... out={out} redo={p.parent.name}` (it "
+                            "and every later stage run again), or use a new out=.")
+
+
+# --- redo=STAGE ----------------------------------------------------------------------------------------
+#: a redo in progress (``{"stages": [...], "aside": "redone/N"}``): finished by the next invocation, whatever its
+#: redo=, before any stage runs, so an interrupted redo never leaves a stage half undone
+REDO_FILE = "redo.json"
+#: the run-level files of the final stage (and what was made from the final policy), moved aside by any redo
+FINAL_FILES = ("final_policy.pt", "results.json", "report.md", "*.png", "videos", "eval_*.json", "probe.json")
+
+
+def run_stages(cfg: ImproveConfig, method) -> list[str]:
+    """The stages ``redo=`` can name, in the order the run makes them: bc, iter1..iterK (loop methods), final."""
+    iters = [f"iter{k}" for k in range(1, cfg.profile.iterations + 1)] if method.loop else []
+    return ["bc", *iters, "final"]
+
+
+def redo_targets(cfg: ImproveConfig, method) -> list[str]:
+    """``redo=STAGE`` -> STAGE and every later stage (``[]`` without redo=); an unknown stage raises ``ValueError``
+    listing the stages (checked before any work)."""
+    if cfg.redo is None:
+        return []
+    names = run_stages(cfg, method)
+    if str(cfg.redo) not in names:
+        raise ValueError(f"redo={cfg.redo!r} is not a stage of this run ({cfg.method}, {cfg.profile.iterations} "
+                         f"iterations); choose one of {', '.join(names)} (it and every later stage run again).")
+    return names[names.index(str(cfg.redo)):]
+
+
+def begin_redo(cfg: ImproveConfig, method, out: Path, stages: Stages) -> dict | None:
+    """Start ``redo=`` (and finish an interrupted one): record it in ``out/redo.json``, take the stages out of
+    ``stages.json`` and move their directories and the final files to ``out/redone/N``. Every step is repeatable;
+    ``finish_redo`` drops the stages' rollouts from the store once it is open and removes the record."""
+    targets = redo_targets(cfg, method)
+    marker = out / REDO_FILE
+    pending = read_json(marker, f"it records a redo in progress; delete it and run again with redo={cfg.redo or 'STAGE'}"
+                        ) if marker.is_file() else None
+    if targets and pending is None:
+        started = [t for t in targets if t in stages.state["done"] or (t != "final" and (out / t).exists())]
+        if not started:
+            done = ", ".join(stages.state["done"]) or "none"
+            raise ValueError(f"redo={cfg.redo}: {out} has nothing of {cfg.redo} or a later stage to redo (done: "
+                             f"{done}); run without redo= to go on with the run.")
+    if not targets and pending is None:
+        return None
+    names = run_stages(cfg, method)
+    if pending is not None:
+        log(f"finishing the interrupted redo of {', '.join(pending['stages'])} ({marker})")
+        first = min(names.index(t) for t in [*pending["stages"], *targets[:1]])
+        redo = {"stages": names[first:], "aside": pending["aside"]}
+    else:
+        taken = [int(p.name) for p in (out / "redone").glob("*") if p.name.isdigit()]
+        redo = {"stages": targets, "aside": f"redone/{max(taken, default=0) + 1}"}
+    write_json_atomic(marker, redo)
+    for t in redo["stages"]:
+        stages.state["done"].pop(t, None)
+    stages._write()
+    aside = out / redo["aside"]
+    moved = [out / t for t in redo["stages"] if t != "final" and (out / t).exists()]
+    moved += [p for pattern in FINAL_FILES for p in sorted(out.glob(pattern))]
+    for p in moved:
+        aside.mkdir(parents=True, exist_ok=True)
+        p.rename(aside / p.name)  # one rename each: a file is either still in the run or aside
+    log(f"redo: {', '.join(redo['stages'])} run again; their files are kept in {aside}")
+    return redo
+
+
+def finish_redo(out: Path, redo: dict | None, store, done: dict) -> None:
+    """The second half of ``begin_redo``, with the store open: drop the redone iterations' rollouts
+    (``rollout_iterK`` and later), rebuild the run log, remove ``out/redo.json``."""
+    if redo is None:
+        return
+    iters = {f"rollout_{t}" for t in redo["stages"] if re.fullmatch(r"iter\d+", t)}
+    dropped = store.remove_episodes(iters) if iters else 0
+    if dropped:
+        log(f"redo: dropped {dropped} rollout episodes ({', '.join(sorted(iters))}) from the store: {store.counts()}")
+    write_run_log(out, done)
+    (out / REDO_FILE).unlink(missing_ok=True)
 
 
 def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
@@ -359,6 +438,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     cfg.validate()
     torch.set_num_threads(cfg.threads)
     method = get_method(cfg.method)
+    redo_targets(cfg, method)  # an unknown redo= stage, before any work
     if cfg.dgac.scorer != "learned" and method.repair is not None:  # the simulator scorers restore states
         from dgacrl.improve.sim_scorer import check_can_snapshot
 
@@ -376,6 +456,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
               "cfgrl_label": cfg.cfgrl.label, "dgac_reference_frame": cfg.dgac.reference_frame,
               "settings": run_settings(cfg)}
     stages = Stages(out, json.loads(json.dumps(config, default=str)))
+    redo = begin_redo(cfg, method, out, stages)
     if stages.state["done"]:
         log(f"resuming {out}: done stages {', '.join(stages.state['done'])} are skipped")
     p, t_start = cfg.profile, time.perf_counter()
@@ -392,6 +473,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     adapted = timed("adapt", lambda: stage_adapt(cfg, pretrained))
     models, info = load_bundle(adapted)
     store = ExperienceStore.open(out / "store", _fingerprint(cfg, info), create=True)
+    finish_redo(out, redo, store, stages.state["done"])
 
     # --- 25 successful expert demos (teleoperation surrogate) -> D_succ, I = 1 -------------------------
     if not stages.done("demos"):

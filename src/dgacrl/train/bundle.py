@@ -53,8 +53,9 @@ def load_bundle(path: str | os.PathLike, expect_dims: dict | None = None):
     except Exception as err:
         raise BundleError(f"{path} is not a readable model bundle ({type(err).__name__}: {err}); it may be "
                           "truncated. A bundle of `dgacrl improve`'s cache is rebuilt by the next run (the unreadable "
-                          "file is kept beside it); a run's own stage bundle cannot be redone in place: start the "
-                          "run again with a new out=; a `dgacrl pretrain` bundle: run it again.") from None
+                          "file is kept beside it); a run's own stage bundle (RUN/STAGE/models.pt): redo the stage "
+                          "and every later one with `dgacrl improve ... out=RUN redo=STAGE`; a `dgacrl pretrain` "
+                          "bundle: run it again.") from None
     if not isinstance(payload, dict) or payload.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{path} is not a dgacrl model bundle.")
     if payload["version"] == 1:
