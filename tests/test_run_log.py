@@ -51,3 +51,36 @@ def test_run_log_lays_the_trainings_end_to_end(tmp_path):
     write_run_log(tmp_path, done)
     assert _rows(log_dir) == rows
     assert (tmp_path / "bc" / "logs" / "csv" / "version_0" / "metrics.csv").is_file()
+
+
+def test_run_log_to_wandb_offline(tmp_path):
+    """wandb=True: the same scalars in an offline W&B run (Lightning's WandbLogger) beside TensorBoard and CSV, one
+    run under one id however often the log is rebuilt."""
+    pytest.importorskip("wandb")
+    _training(tmp_path / "bc", [9, 19])
+    done = {"bc": {"successes": 2, "episodes": 4}, "final": {"successes": 5, "episodes": 10}}
+    log_dir = write_run_log(tmp_path, done, wandb=True)
+    tags = {k for r in _rows(log_dir) for k in r if k != "step"}
+    assert {"bc/bc/train/loss", "success/bc", "success/final_hi"} <= tags
+    (run,) = (log_dir / "wandb").glob("offline-run-*/run-*.wandb")
+    wandb_id = (tmp_path / "logs" / "wandb.id").read_text()
+    assert run.name == f"run-{wandb_id}.wandb"
+    data = run.read_bytes()  # W&B's record log: every scalar's key is in it as text
+    assert all(tag.encode() in data for tag in tags), [t for t in tags if t.encode() not in data]
+    write_run_log(tmp_path, done, wandb=True)  # a rebuild (after the next stage): still one run, the same id
+    assert [p.name for p in (log_dir / "wandb").glob("offline-run-*/run-*.wandb")] == [run.name]
+
+
+def test_wandb_without_the_package_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    from dgacrl.cli import main
+    from dgacrl.config import ImproveConfig
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb -> ImportError, as where it is not installed
+    with pytest.raises(ValueError, match=r"pip install dgacrl\[wandb\]"):
+        ImproveConfig(out=str(tmp_path), wandb=True).validate()
+    with pytest.raises(SystemExit, match=r"dgacrl improve: wandb=true .* pip install dgacrl\[wandb\]"):
+        main(["improve", "wandb=true", f"out={tmp_path}", f"hydra.run.dir={tmp_path}/h"])
+    assert not (tmp_path / "stages.json").exists()
+    ImproveConfig(out=str(tmp_path)).validate()  # off (the default): no wandb needed

@@ -462,8 +462,10 @@ class ImproveConfig:
     #: rollout / evaluation worker processes (one torch thread each); None: the usable cores (dgacrl/cores.py)
     workers: Any = None
     #: redo=STAGE (bc, iter1, iter2, ..., final): run that finished stage and every later one of the run at ``out``
-    #: again (their files moved to out/redone/N, their rollouts dropped from the store; improve/loop.py ``redo``)
+    #: again (their files moved to out/redone/N, their rollouts dropped from the store; improve/loop.py begin_redo)
     redo: str | None = None
+    #: the run log (RUN/logs/run) also to Weights & Biases, offline (improve/run_log.py; pip install dgacrl[wandb])
+    wandb: bool = False
     profile: ProfileSchema = field(default_factory=ProfileSchema)
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
@@ -554,6 +556,10 @@ class ImproveConfig:
         self.profile.validate()
         self.cfgrl.validate()
         self.awr.validate()
+        if self.wandb:
+            from dgacrl.improve.run_log import require_wandb
+
+            require_wandb()
         return self
 
 

@@ -238,7 +238,7 @@ def begin_redo(cfg: ImproveConfig, method, out: Path, stages: Stages) -> dict | 
     return redo
 
 
-def finish_redo(out: Path, redo: dict | None, store, done: dict) -> None:
+def finish_redo(out: Path, redo: dict | None, store, done: dict, wandb: bool = False) -> None:
     """The second half of ``begin_redo``, with the store open: drop the redone iterations' rollouts
     (``rollout_iterK`` and later), rebuild the run log, remove ``out/redo.json``."""
     if redo is None:
@@ -247,7 +247,7 @@ def finish_redo(out: Path, redo: dict | None, store, done: dict) -> None:
     dropped = store.remove_episodes(iters) if iters else 0
     if dropped:
         log(f"redo: dropped {dropped} rollout episodes ({', '.join(sorted(iters))}) from the store: {store.counts()}")
-    write_run_log(out, done)
+    write_run_log(out, done, wandb)
     (out / REDO_FILE).unlink(missing_ok=True)
 
 
@@ -473,7 +473,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     adapted = timed("adapt", lambda: stage_adapt(cfg, pretrained))
     models, info = load_bundle(adapted)
     store = ExperienceStore.open(out / "store", _fingerprint(cfg, info), create=True)
-    finish_redo(out, redo, store, stages.state["done"])
+    finish_redo(out, redo, store, stages.state["done"], cfg.wandb)
 
     # --- 25 successful expert demos (teleoperation surrogate) -> D_succ, I = 1 -------------------------
     if not stages.done("demos"):
@@ -514,7 +514,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
         models, info = load_bundle(bc_bundle)
         ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, 1.0, "eval bc")
         stages.finish("bc", {**ev, "bundle": str(bc_bundle)})
-        write_run_log(out, stages.state["done"])
+        write_run_log(out, stages.state["done"], cfg.wandb)
         log(f"BC policy: success {ev['successes']}/{ev['episodes']}")
     current = bc_bundle
     guidance = 1.0
@@ -537,7 +537,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
             ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, guidance, f"eval {name}")
             timings[name] = time.perf_counter() - t0
             stages.finish(name, {**ev, **result})
-            write_run_log(out, stages.state["done"])
+            write_run_log(out, stages.state["done"], cfg.wandb)
             current = Path(result["bundle"])
             log(f"{name}: rollouts {result['rollouts']['successes']}/{result['rollouts']['episodes']} succeeded; "
                 f"policy now {ev['successes']}/{ev['episodes']}")
@@ -557,7 +557,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     from dgacrl.eval.report import verdict, write_report
 
     write_report(out, results)
-    write_run_log(out, stages.state["done"])
+    write_run_log(out, stages.state["done"], cfg.wandb)
     lo, hi = final["ci95"]
     log(f"done: BC {results['stages']['bc']['success_rate']:.0%} -> final {final['success_rate']:.0%} "
         f"(95% CI {lo:.0%}-{hi:.0%}, {final['episodes']} eval episodes); {out / 'results.json'}")

@@ -15,6 +15,10 @@ DGAC's counts and the advantage labels' I = 1 share:
 ``write_run_log`` rebuilds the whole log from ``stages.json`` and the stages' CSV logs, so it is the same
 after a resume as after an uninterrupted run (the loop calls it after every stage). ``tensorboard --logdir
 RUN/logs/run``.
+
+With ``wandb=true`` (``pip install dgacrl[wandb]``) the same scalars also go to Lightning's ``WandbLogger``, offline:
+one W&B run under ``RUN/logs/run/wandb`` (rebuilt with the rest; its id, kept in ``RUN/logs/wandb.id``, stays
+the same), uploaded when wanted with ``wandb sync RUN/logs/run/wandb/latest-run``.
 """
 
 from __future__ import annotations
@@ -23,11 +27,39 @@ import csv
 import math
 import re
 import shutil
+import uuid
 from pathlib import Path
 
 #: the trainings of an iteration, in the order they run (crossfit folds before the extraction)
 ITERATION_TRAININGS = ("finetune", "crossfit/fold*", "policy")
 RUN_LOG = Path("logs") / "run"
+WANDB_MISSING = ("wandb=true logs the run to Weights & Biases, but the wandb package is not installed: "
+                 "pip install dgacrl[wandb] (or pip install wandb), or leave wandb=false.")
+
+
+def require_wandb() -> None:
+    """``ValueError`` (what to install) where the ``wandb`` package is missing; for ``ImproveConfig.validate``."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ValueError(WANDB_MISSING) from None
+
+
+def wandb_logger(out: Path, log_dir: Path):
+    """Lightning's ``WandbLogger`` for the run log: offline (nothing leaves the machine until ``wandb sync``), in
+    ``log_dir/wandb``, under the run's own id (``out/logs/wandb.id``, made once) and named after the run directory."""
+    require_wandb()
+    import wandb
+    from lightning.pytorch.loggers import WandbLogger
+
+    id_file = out / "logs" / "wandb.id"
+    if not id_file.is_file():
+        id_file.parent.mkdir(parents=True, exist_ok=True)
+        id_file.write_text(uuid.uuid4().hex[:12])
+    log_dir.mkdir(parents=True, exist_ok=True)
+    return WandbLogger(name=out.absolute().name, save_dir=str(log_dir), id=id_file.read_text().strip(),
+                       project="dgacrl", offline=True,
+                       settings=wandb.Settings(x_disable_stats=True, console="off", silent=True))
 
 
 def stage_order(done: dict) -> list[str]:
@@ -88,9 +120,10 @@ def stage_metrics(stage: str, result: dict) -> dict[str, float]:
     return {k: float(v) for k, v in m.items() if v is not None and math.isfinite(float(v))}
 
 
-def write_run_log(out: Path, done: dict) -> Path:
+def write_run_log(out: Path, done: dict, wandb: bool = False) -> Path:
     """(Re)write ``out/logs/run`` from the finished stages ``done`` (``stages.json``) and their trainings' CSV logs;
-    returns the log directory. Nothing else of the run is touched."""
+    returns the log directory. Nothing else of the run is touched. ``wandb``: the same scalars to an offline W&B run
+    too (``wandb_logger``)."""
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     out = Path(out)
@@ -99,6 +132,8 @@ def write_run_log(out: Path, done: dict) -> Path:
         shutil.rmtree(log_dir)
     loggers = [TensorBoardLogger(str(log_dir.parent), name=log_dir.name, version="tensorboard", default_hp_metric=False),
                CSVLogger(str(log_dir.parent), name=log_dir.name, version="csv")]
+    if wandb:
+        loggers.append(wandb_logger(out, log_dir))
     step = 0
     for stage in stage_order(done):
         for name, d in training_dirs(out, stage):
@@ -114,4 +149,6 @@ def write_run_log(out: Path, done: dict) -> Path:
     for lg in loggers:
         lg.save()
         lg.finalize("success")
+    if wandb:
+        loggers[-1].experiment.finish()  # writes the offline run out; the next rebuild starts a new one
     return log_dir
