@@ -95,6 +95,27 @@ def test_redo_a_stage_equals_a_fresh_run(pretrained, tmp_path):
     assert not (tmp_path / "new" / "stages.json").exists()
 
 
+def test_report_shows_the_bc_and_final_policies_on_the_same_seeds(pretrained, tmp_path):
+    """report.md links a GIF of the BC and of the final policy for each of the first ``gifs`` evaluation seeds; each
+    is the episode its evaluation ran on that seed (the GIFs' successes add up to the evaluations'); gifs=0: none."""
+    import re
+
+    out = tmp_path / "run"
+    res = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0", "gifs=2",
+                   "profile.stage_eval_episodes=2")
+    report = (out / "report.md").read_text()
+    links = re.findall(r"!\[(bc|final), seed (\d+): (success|failure)\]\((videos/[^)]+\.gif)\)", report)
+    seeds = [str(res["final"]["first_eval_seed"] + i) for i in range(2)]
+    assert sorted((p, s) for p, s, _, _ in links) == sorted((p, s) for p in ("bc", "final") for s in seeds)
+    for _, _, _, path in links:
+        assert (out / path).is_file() and (out / path).read_bytes()[:6] == b"GIF89a"
+    won = {p: sum(o == "success" for q, _, o, _ in links if q == p) for p in ("bc", "final")}
+    assert won == {"bc": res["stages"]["bc"]["successes"], "final": res["final"]["successes"]}
+    assert res["seconds"]["videos"] > 0
+    _improve(pretrained, tmp_path / "off", "bc", "gifs=0")
+    assert not (tmp_path / "off" / "videos").exists() and ".gif" not in (tmp_path / "off" / "report.md").read_text()
+
+
 @pytest.mark.parametrize("method", ["bc", "awr"])
 def test_baselines_share_the_loop(pretrained, tmp_path, method):
     res = _improve(pretrained, tmp_path / method, method)
@@ -276,6 +297,11 @@ def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
         assert row in text, row
 
 
+def _filtered_episodes(data: str) -> int:
+    """The episode count of a study row's ``data`` ("N episodes, M windows")."""
+    return int(data.split(" episodes")[0])
+
+
 def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, capsys):
     """tools/extraction_study.py end to end on a tiny policy_init=previous run: the start policy, the demo-only
     control and a CFGRL label are re-extracted, DGAC redone with another gate, all evaluated on tuning seeds;
@@ -326,6 +352,17 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert d["own_to_expert_all_cm"] >= 0
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")
+    # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
+    store_files = sorted(p.name for p in (out / "store").rglob("*"))
+    assert study.main([str(out), "--iteration", "1", "--variants", "filtered,outcome-norepair", "--extra-rollouts",
+                       "2", "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["extra_rollouts"]["episodes"] == 2
+    before = _filtered_episodes(rows["bc_demos"]["data"])  # demos only, from the first call
+    assert _filtered_episodes(res["rows"][0]["data"]) >= before
+    assert sorted(p.name for p in (out / "store").rglob("*")) == store_files
+    with pytest.raises(SystemExit, match="stored repairs"):
+        study.main([str(out), "--iteration", "1", "--variants", "paper", "--extra-rollouts", "1", "--episodes", "1"])
     # tools/ema_warmup_check.py: BC from the pretrained bundle on the run's demos, averaged, on tuning seeds
     import tools.ema_warmup_check as ema
 

@@ -466,6 +466,8 @@ class ImproveConfig:
     redo: str | None = None
     #: the run log (RUN/logs/run) also to Weights & Biases, offline (improve/run_log.py; pip install dgacrl[wandb])
     wandb: bool = False
+    #: report.md shows GIFs of the BC and the final policy on the first ``gifs`` evaluation seeds (0: none)
+    gifs: int = 1
     profile: ProfileSchema = field(default_factory=ProfileSchema)
     dgac: DGACSchema = field(default_factory=DGACSchema)
     cfgrl: CFGRLSchema = field(default_factory=CFGRLSchema)
@@ -556,6 +558,8 @@ class ImproveConfig:
         self.profile.validate()
         self.cfgrl.validate()
         self.awr.validate()
+        if isinstance(self.gifs, bool) or not isinstance(self.gifs, int) or self.gifs < 0:
+            raise ValueError(f"gifs must be an integer >= 0 (0: no policy videos in report.md), got gifs={self.gifs!r}.")
         if self.wandb:
             from dgacrl.improve.run_log import require_wandb
 

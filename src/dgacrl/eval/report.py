@@ -152,7 +152,29 @@ def plot_advantages(run: Path, iterations: int, path: Path) -> Path | None:
     return path
 
 
-def write_report(run: str | Path, results: dict) -> Path:
+def video_lines(run: Path, videos: list[dict]) -> list[str]:
+    """A table of the policy videos (``improve.loop.policy_videos``'s rows): one row per evaluation seed, one
+    column per policy, each cell the GIF and the episode's outcome; only files that exist are linked."""
+    videos = [v for v in videos if (run / v["path"]).is_file()]
+    if not videos:
+        return []
+    policies = list(dict.fromkeys(v["policy"] for v in videos))
+    cell = {(v["policy"], v["seed"]): v for v in videos}
+    lines = ["", "Policies on the same evaluation seeds (each the episode of its evaluation on that seed):", "",
+             "| seed | " + " | ".join(policies) + " |", "|---|" + "---|" * len(policies)]
+    for seed in sorted({v["seed"] for v in videos}):
+        row = []
+        for p in policies:
+            v = cell.get((p, seed))
+            outcome = "success" if v and v["success"] else "failure"
+            row.append(f"![{p}, seed {seed}: {outcome}]({v['path']})<br>{outcome}, {v['steps']} steps" if v else "")
+        lines.append(f"| {seed} | " + " | ".join(row) + " |")
+    return lines
+
+
+def write_report(run: str | Path, results: dict, videos: list[dict] | None = None) -> Path:
+    """``run/report.md`` (and its figures) from ``results``; ``videos``: the policy GIFs to show
+    (``video_lines``)."""
     run = Path(run)
     lines = [f"# {results['task']} / {results['robot']} — method `{results['method']}`, seed {results['seed']}",
              "", f"Profile `{results['profile']}`; evaluation seeds from {results['final']['first_eval_seed']} "
@@ -180,6 +202,7 @@ def write_report(run: str | Path, results: dict) -> Path:
     if loss is not None:
         loss.savefig(run / "policy_loss.png", dpi=120)
         lines += ["", "![policy training loss of BC and each extraction](policy_loss.png)"]
+    lines += video_lines(run, videos or [])
     if "seconds" in results:
         lines += ["", "Seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in results["seconds"].items())]
     hydra = [f"`{p.relative_to(run)}`" for p in (run / ".hydra" / "config.yaml", run / ".hydra" / "overrides.yaml")

@@ -12,17 +12,18 @@ from dgacrl.eval.stats import RolloutStats
 
 
 def run_episode(env, act: Callable[[dict], np.ndarray], seed: int, reset: Callable[[], None] | None = None,
-                frames: list | None = None, frame_size: tuple[int, int] = (120, 160)) -> dict:
+                frames: list | None = None, frame_size: tuple[int, int] = (120, 160), frame_every: int = 1) -> dict:
     """One episode from ``env.reset(seed=seed)`` stepping the gymnasium env directly (videos; the sequential
     baseline of ``tools/bench_rollouts.py``); returns the final ``info`` plus ``steps``. With ``frames`` (a list)
-    head-camera RGB frames are appended to it."""
+    head-camera RGB frames are appended to it, one every ``frame_every`` steps and the last (rendering costs more
+    than the step)."""
     obs, info = env.reset(seed=seed)
     if reset is not None:
         reset()
     steps = 0
     base = env.unwrapped
     while True:
-        if frames is not None:
+        if frames is not None and steps % frame_every == 0:
             frames.append(base.render_camera(*frame_size))
         obs, _, terminated, truncated, info = env.step(act(obs))
         steps += 1

@@ -424,6 +424,40 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
             "ci95": [lo, hi], "invalid": stats.invalid}
 
 
+def policy_videos(cfg: ImproveConfig, out: Path, policies: list[tuple[str, Path, float]]) -> list[dict]:
+    """GIFs of each policy ``(label, bundle, guidance)`` on the first ``cfg.gifs`` evaluation seeds, the same seeds
+    for every policy, each the episode its evaluation ran on that seed (``PolicyActor.reset(seed)`` draws the
+    deployed module's noise): ``out/videos/LABEL_seedS.gif`` (head camera, 96x128, every 2nd step), listed with their outcomes in
+    ``out/videos/videos.json``, which a resumed run reuses. ``[]`` with ``gifs=0``."""
+    if cfg.gifs <= 0:
+        return []
+    index = out / "videos" / "videos.json"
+    if index.is_file():
+        return read_json(index, "it lists the report's policy videos; delete the videos/ directory to render "
+                                "them again.")["videos"]
+    from dgacrl.eval.rollout import run_episode, write_video
+    from dgacrl.improve.rollouts import make_actor
+
+    rows = []
+    for label, bundle, guidance in policies:
+        models, info = load_bundle(bundle)
+        env = _env(cfg, info)
+        actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
+        try:
+            for seed in range(cfg.eval_seed, cfg.eval_seed + cfg.gifs):
+                frames: list = []
+                ep = run_episode(env, actor.act, seed, reset=lambda s=seed: actor.reset(s), frames=frames,
+                                 frame_size=(96, 128), frame_every=2)
+                path = write_video(frames, str(out / "videos" / f"{label}_seed{seed}.gif"))
+                rows.append({"policy": label, "seed": seed, "success": bool(ep.get("success", False)),
+                             "steps": int(ep["steps"]), "path": relative_to_run(out, path)})
+        finally:
+            env.close()
+    write_json_atomic(index, {"videos": rows})
+    log(f"policy videos: {', '.join(r['path'] for r in rows)}")
+    return rows
+
+
 def _with_policy(bundle: Path, policy, out: Path, extra: dict) -> Path:
     models, info = load_bundle(bundle)
     models["policy"].load_state_dict(policy.state_dict())
@@ -551,12 +585,13 @@ def run_improve(cfg: ImproveConfig) -> dict:
     save_bundle(out / "final_policy.pt", *_reload(current), extra={"stage": "final", "guidance": guidance,
                                                                    "method": cfg.method, "seed": cfg.seed})
     store.close()
+    videos = timed("videos", lambda: policy_videos(cfg, out, [("bc", bc_bundle, 1.0), ("final", current, guidance)]))
     results = build_results(cfg, stages, final)
     results["seconds"] = stages.add_seconds({**timings, "total": time.perf_counter() - t_start})
     write_json_atomic(out / "results.json", results)
     from dgacrl.eval.report import verdict, write_report
 
-    write_report(out, results)
+    write_report(out, results, videos)
     write_run_log(out, stages.state["done"], cfg.wandb)
     lo, hi = final["ci95"]
     log(f"done: BC {results['stages']['bc']['success_rate']:.0%} -> final {final['success_rate']:.0%} "
