@@ -127,6 +127,10 @@ class TrainerSchema:
     #: ramp the average's decay up as min(ema_decay, (1 + n) / (10 + n)) after n updates (TensorFlow's
     #: ExponentialMovingAverage ``num_updates``), so a short stage's average does not keep its first iterates
     ema_warmup: bool = True
+    #: learning-rate schedule (train/module.lr_factor): "constant" (the paper's) | "cosine" (decay to 0 at max_steps),
+    #: each after a linear warm-up over lr_warmup_steps (0: none); the lr is then logged (lr-AdamW)
+    lr_schedule: str = "constant"
+    lr_warmup_steps: int = 0
 
     def validate(self) -> None:
         for name in ("max_steps", "batch_size", "val_every", "checkpoint_every", "log_every", "threads", "devices",
@@ -137,6 +141,12 @@ class TrainerSchema:
             raise ValueError(f"trainer.lr must be > 0, got {self.lr}.")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
             raise ValueError(f"trainer.ema_decay must be in (0, 1) or null, got {self.ema_decay}.")
+        from dgacrl.train.module import LR_SCHEDULES
+
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"trainer.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}.")
+        if self.lr_warmup_steps < 0:
+            raise ValueError(f"trainer.lr_warmup_steps must be >= 0, got {self.lr_warmup_steps}.")
         if self.strategy not in ("auto", "ddp", "ddp_spawn"):
             raise ValueError(f"trainer.strategy must be auto, ddp or ddp_spawn, got {self.strategy!r}.")
         if self.accelerator not in ("auto", "cpu", "gpu"):

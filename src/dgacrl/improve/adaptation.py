@@ -354,7 +354,7 @@ def adapt_models(models, episodes, info: dict, steps: int, batch_size: int = 32,
     from dgacrl.train.bundle import save_bundle
     from dgacrl.train.fit import make_trainer
     from dgacrl.train.module import JointModule, LossWeights, OptimConfig
-    from dgacrl.train.pretrain import ThroughputMeter
+    from dgacrl.train.pretrain import TrainThroughput
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}.")
@@ -378,7 +378,7 @@ def adapt_models(models, episodes, info: dict, steps: int, batch_size: int = 32,
                          grad_clip=grad_clip, val_every=steps, checkpoint_every=checkpoint_every,
                          log_every=log_every)
     tcfg.validate()
-    trainer = make_trainer(str(out), tcfg, [ThroughputMeter()], steps, val=False)
+    trainer = make_trainer(str(out), tcfg, [TrainThroughput()], steps, val=False)
     last = os.path.join(out, "checkpoints", "last.ckpt")
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=last if resume and os.path.isfile(last) else None)

@@ -124,7 +124,8 @@ def run_settings(cfg: ImproveConfig) -> dict:
                                   "policy_init": cfg.policy_init, "demo_fraction": cfg.demo_fraction,
                                   "repair_fraction": cfg.repair_fraction,
                                   "trainer": {k: getattr(cfg.trainer, k) for k in ("lr", "weight_decay", "grad_clip",
-                                                                                   "ema_decay", "ema_warmup")},
+                                                                                   "ema_decay", "ema_warmup",
+                                                                                   "lr_schedule", "lr_warmup_steps")},
                                   "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture)},
                                  default=str))
 

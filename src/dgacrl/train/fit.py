@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 import lightning as L
-from lightning.pytorch.callbacks import ModelCheckpoint, WeightAveraging
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, WeightAveraging
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from torch import nn
 
@@ -29,11 +29,14 @@ def ema_avg_fn(decay: float, warmup: bool = True):
 
 def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L.Trainer:
     """The Lightning Trainer of every dgacrl training stage (CPU, progress bar, CSV + TensorBoard logs,
-    a ``last.ckpt`` every ``checkpoint_every`` steps, the EMA of the weights where ``ema_decay`` is set)."""
+    a ``last.ckpt`` every ``checkpoint_every`` steps, the EMA of the weights where ``ema_decay`` is set, the lr in
+    the logs (``lr-AdamW``) where it follows a schedule)."""
     ckpt = ModelCheckpoint(dirpath=os.path.join(out, "checkpoints"), save_last=True, save_top_k=0,
                            every_n_train_steps=cfg.checkpoint_every)
     if cfg.ema_decay is not None:  # the averaged weights replace the trained ones when fit ends; a resume keeps the EMA
         callbacks = [*callbacks, WeightAveraging(avg_fn=ema_avg_fn(cfg.ema_decay, cfg.ema_warmup))]
+    if optim_config(cfg).scheduled:
+        callbacks = [*callbacks, LearningRateMonitor(logging_interval="step")]
     loggers = [CSVLogger(os.path.join(out, "logs"), name="csv"),
                TensorBoardLogger(os.path.join(out, "logs"), name="tensorboard")]
     return L.Trainer(
@@ -46,14 +49,19 @@ def make_trainer(out: str, cfg, callbacks: list, max_steps: int, val: bool) -> L
 
 
 
+def optim_config(cfg) -> OptimConfig:
+    """The optimizer settings of a ``TrainerSchema``: lr, weight decay, clipping, the lr schedule and its warm-up."""
+    return OptimConfig(cfg.lr, cfg.weight_decay, cfg.grad_clip, getattr(cfg, "lr_schedule", "constant"),
+                       getattr(cfg, "lr_warmup_steps", 0))
+
+
 def fit(models: nn.ModuleDict, train_set, weights: LossWeights, steps: int, out: str, trainer_cfg,
         val_set=None, policy_objective: nn.Module | None = None, seed: int = 0, resume: bool = True) -> JointModule:
     """Train ``models`` in place for ``steps`` (AdamW, paper lr) with ``weights`` selecting the terms;
     checkpoints and logs under ``out``; resumes from ``out/checkpoints/last.ckpt`` when ``resume``."""
     L.seed_everything(seed, verbose=False)
     module = JointModule(models["policy"], models["dynamics"], models["value"], weights,
-                         OptimConfig(trainer_cfg.lr, trainer_cfg.weight_decay, trainer_cfg.grad_clip),
-                         policy_objective=policy_objective)
+                         optim_config(trainer_cfg), policy_objective=policy_objective)
     dm = WindowDataModule(train_set, val_set, batch_size=trainer_cfg.batch_size, seed=seed)
     trainer = make_trainer(out, trainer_cfg, [], steps, val=val_set is not None)
     last = os.path.join(out, "checkpoints", "last.ckpt")

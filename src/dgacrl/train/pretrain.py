@@ -14,34 +14,40 @@ from dataclasses import asdict
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.callbacks import ThroughputMonitor
+from lightning.pytorch.trainer.states import RunningStage
 
 from dgacrl.config import PretrainConfig
 from dgacrl.data.datamodule import EpisodeDataModule
 from dgacrl.train.bundle import save_bundle
-from dgacrl.train.fit import make_trainer
+from dgacrl.train.fit import make_trainer, optim_config
 from dgacrl.train.factory import build_models, fit_on_dataset, models_config, window_config
-from dgacrl.train.module import JointModule, LossWeights, OptimConfig
+from dgacrl.train.module import JointModule, LossWeights
 
 logger = logging.getLogger(__name__)
 
 
-class ThroughputMeter(Callback):
-    """Training samples per second over the run (excluding validation)."""
+def _batch_size(batch) -> int:
+    return int(batch.batch_size[0])
+
+
+class TrainThroughput(ThroughputMonitor):
+    """Lightning's ``ThroughputMonitor`` (``train/time``, ``train/samples`` and, over its window of 100 batches,
+    ``train/device/samples_per_sec`` in the training's logs), with the whole training's samples per second: wall
+    time from the start of training, validation excluded (the monitor's own accounting), data loading and logging
+    included."""
 
     def __init__(self):
-        self.samples, self.seconds, self._t0 = 0, 0.0, None
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-        self._t0 = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-        self.seconds += time.perf_counter() - self._t0
-        self.samples += batch.batch_size[0]
+        super().__init__(batch_size_fn=_batch_size)
 
     @property
     def samples_per_s(self) -> float:
-        return self.samples / self.seconds if self.seconds else float("nan")
+        throughput = self._throughputs.get(RunningStage.TRAINING)  # the monitor's Throughput of the fit stage
+        try:
+            m = throughput.compute()
+        except (AttributeError, IndexError):  # no training batch yet
+            return float("nan")
+        return m["samples"] / m["time"] if m["time"] else float("nan")
 
 
 def run_pretrain(cfg: PretrainConfig) -> dict:
@@ -59,9 +65,9 @@ def run_pretrain(cfg: PretrainConfig) -> dict:
     fit_on_dataset(models, dm.train_set, seed=cfg.seed)
     policy, dynamics, value = models["policy"], models["dynamics"], models["value"]
     module = JointModule(policy, dynamics, value, LossWeights(),
-                         OptimConfig(cfg.trainer.lr, cfg.trainer.weight_decay, cfg.trainer.grad_clip),
+                         optim_config(cfg.trainer),
                          hparams={"model": mc.to_dict(), "window": asdict(window), "vocab": dm.vocab.to_list()})
-    meter = ThroughputMeter()
+    meter = TrainThroughput()
     trainer = make_trainer(cfg.out, cfg.trainer, [meter], cfg.trainer.max_steps, val=dm.val_set is not None)
     last = os.path.join(cfg.out, "checkpoints", "last.ckpt")
     resume = last if os.path.isfile(last) else None
