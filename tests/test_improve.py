@@ -358,8 +358,10 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                        "2", "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
     assert res["extra_rollouts"]["episodes"] == 2
-    before = _filtered_episodes(rows["bc_demos"]["data"])  # demos only, from the first call
-    assert _filtered_episodes(res["rows"][0]["data"]) >= before
+    from dgacrl.eval.probe import load_iteration
+
+    stored_succ = len(load_iteration(out, 1)[4])  # demos + the run's successful rollouts
+    assert _filtered_episodes(res["rows"][0]["data"]) == stored_succ + res["extra_rollouts"]["successes"]
     assert sorted(p.name for p in (out / "store").rglob("*")) == store_files
     with pytest.raises(SystemExit, match="stored repairs"):
         study.main([str(out), "--iteration", "1", "--variants", "paper", "--extra-rollouts", "1", "--episodes", "1"])

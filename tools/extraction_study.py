@@ -22,6 +22,11 @@ disjoint from training and from the evaluation seeds the results tables use):
 or the simulation-only ``simulator`` / ``rollout`` ceilings, docs/improvement.md) and the ``--set dgac.*=...``
 overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own store and labels are not touched.
 
+``--extra-rollouts N`` adds N more rollouts of the iteration's policy (on the next training seeds of the iteration,
+after the run's own ``rollouts_per_iter``) to its data, in memory: what would more of the loop's own data be worth?
+It needs variants that do not read the run's stored repairs (``start``, ``bc_demos``, ``filtered``,
+``LABEL-norepair``) or ``--repair``; the cross-fitted V is then fitted anew outside the run.
+
     python tools/extraction_study.py RUN --iteration 1 --variants start,filtered,paper,outcome \
         --episodes 50 --guidance 1.0,1.5 [--steps 3000] [--repair simulator --set dgac.delta_s=0] [--json OUT.json]
 """
@@ -93,7 +98,7 @@ def main(argv=None) -> int:
     from dgacrl.improve.policy_update import extraction_indicator, extraction_sampling, mixture_weights, train_policy
     from dgacrl.improve.rollouts import make_policy, record
     from dgacrl.improve.run_setup import rollout_env, run_env, task_instruction
-    from dgacrl.seeds import TUNE_SEED_BASE
+    from dgacrl.seeds import ROLLOUT_SEEDS, SEED_STRIDE, TUNE_SEED_BASE
     from dgacrl.train.bundle import load_bundle
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -137,6 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--branch-losses", action="store_true",
                     help="also report each re-extracted policy's flow-matching loss on demo / own-success / failed "
                          "windows under I = 1, 0, null (branch_losses)")
+    ap.add_argument("--extra-rollouts", type=int, default=0,
+                    help="add this many rollouts of the iteration's policy (next training seeds) to its data, in memory")
     ap.add_argument("--json", default=None, help="write the rows here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -166,12 +173,33 @@ def main(argv=None) -> int:
                          "re-extracts from the previous stage (policy_init=previous) only.")
     cfg, models, info, guidance_start, succ, fail = load_iteration(run, k, cfg)
     window, vocab = info["window"], info["vocab"]
+    scratch = Path(tempfile.mkdtemp(prefix="extraction_study_"))
+    extra_stats = None
+    if args.extra_rollouts:
+        reads_repairs = [v for v in variants if v not in ("start", "bc_demos", "filtered") and not v.endswith("-norepair")]
+        if reads_repairs and args.repair is None and not args.set and args.repair_method == "dgac":
+            raise SystemExit(f"--extra-rollouts changes the iteration's windows, so the stored repairs of {reads_repairs} "
+                             "no longer apply: use start, bc_demos, filtered or LABEL-norepair variants, or --repair.")
+        if args.oracle is not None or args.compare_oracle:
+            raise SystemExit("--extra-rollouts cannot be combined with --oracle / --compare-oracle (they read the "
+                             "stored repairs' states).")
+        first = cfg.seed * SEED_STRIDE + ROLLOUT_SEEDS + 1000 * k + cfg.profile.rollouts_per_iter
+        extra, extra_stats = record(rollout_env(cfg, info),
+                                    make_policy(models["policy"], info, task_instruction(cfg), guidance=guidance_start,
+                                                execute=cfg.execute),
+                                    list(range(first, first + args.extra_rollouts)), f"rollout_iter{k}",
+                                    desc="extra rollouts", workers=1)
+        succ = succ + [e for e in extra if e[1]["success"]]
+        fail = fail + [e for e in extra if not e[1]["success"]]
+        print(f"extra rollouts (seeds {first}..{first + args.extra_rollouts - 1}): {extra_stats.successes}/"
+              f"{extra_stats.episodes} successful", flush=True)
     all_set = EpisodeWindows(succ + fail, replace(window, indicator=1), vocab)
     kind = torch.tensor([0 if m.get("source") == "demo" else 1 if m.get("success") else 2
                          for m in all_set.metas])[all_set.frame_episode]  # per window: demo / own success / failed
     groups = {g: torch.nonzero(kind == i).flatten() for i, g in enumerate(("demo", "own_success", "failed"))}
     relabels = torch.load(labels_path, weights_only=True)["relabels"]
-    crossfit = crossfit_values(cfg, current, models, all_set, run / f"iter{k}") if cfg.value_folds > 1 else None
+    crossfit = (crossfit_values(cfg, current, models, all_set, scratch if args.extra_rollouts else run / f"iter{k}")
+                if cfg.value_folds > 1 else None)
     repair_stats = None
     if args.repair is not None or args.set or args.repair_method != "dgac":
         dgac = cfg.dgac
@@ -312,6 +340,9 @@ def main(argv=None) -> int:
                                                    "dgac_overrides": args.set, "policy_overrides": policy_overrides,
                                                    "trainer_overrides": args.trainer_set,
                                                    "cfgrl_overrides": args.cfgrl_set,
+                                                   "extra_rollouts": None if extra_stats is None else
+                                                   {"episodes": extra_stats.episodes,
+                                                    "successes": extra_stats.successes},
                                                    "rows": rows}, indent=1))
     return 0
 
