@@ -10,6 +10,9 @@ disjoint from training and from the evaluation seeds the results tables use):
 - ``start``: the policy the iteration started from, not re-trained (the reference);
 - ``bc_demos``: plain BC on the demos alone for the extraction budget (compute-matched control);
 - ``filtered``: plain BC on D_succ, the demos and the successful rollouts (success-filtered BC);
+- ``bc_all``: plain BC on every window of the iteration (demos and all rollouts);
+- ``contrast``: ``bc_demos`` and ``bc_all`` trained apart and sampled with guidance from the second towards the
+  first at each ``--guidance`` (``models/contrast.py``: CFG whose branches cannot mix; w = 1 is ``bc_demos``);
 - ``bc_repair``: plain BC on the demos and DGAC's repaired windows (their corrected chunks), nothing else: is a
   repair as good a supervision as a demo?
 - ``bc_failed``: its control, the demos and every failed state DGAC processed (repaired or not) with their own
@@ -51,7 +54,7 @@ from dgacrl.improve.advantage import LABELS
 def parse_variants(text: str) -> list[str]:
     """``"start,filtered,paper"`` -> the list, each checked (``ValueError`` names the valid ones)."""
     names = [v.strip() for v in text.split(",") if v.strip()]
-    valid = ("start", "bc_demos", "filtered", "bc_repair", "bc_failed") + LABELS + tuple(f"{lab}-norepair" for lab in LABELS)
+    valid = ("start", "bc_demos", "filtered", "bc_all", "contrast", "bc_repair", "bc_failed") + LABELS + tuple(f"{lab}-norepair" for lab in LABELS)
     bad = [v for v in names if v not in valid]
     if bad or not names:
         raise ValueError(f"unknown variant(s) {bad or text!r}; choose from {', '.join(valid)}.")
@@ -97,6 +100,7 @@ def main(argv=None) -> int:
     from dgacrl.improve.oracle import chunk_distance, expert_corrections
     from dgacrl.improve.policy_update import extraction_indicator, extraction_sampling, mixture_weights, train_policy
     from dgacrl.improve.rollouts import make_policy, record
+    from dgacrl.models.contrast import ContrastPolicy
     from dgacrl.improve.run_setup import rollout_env, run_env, task_instruction
     from dgacrl.seeds import ROLLOUT_SEEDS, SEED_STRIDE, TUNE_SEED_BASE
     from dgacrl.train.bundle import load_bundle
@@ -176,7 +180,8 @@ def main(argv=None) -> int:
     scratch = Path(tempfile.mkdtemp(prefix="extraction_study_"))
     extra_stats = None
     if args.extra_rollouts:
-        reads_repairs = [v for v in variants if v not in ("start", "bc_demos", "filtered") and not v.endswith("-norepair")]
+        reads_repairs = [v for v in variants if v not in ("start", "bc_demos", "filtered", "bc_all", "contrast")
+                         and not v.endswith("-norepair")]
         if reads_repairs and args.repair is None and not args.set and args.repair_method == "dgac":
             raise SystemExit(f"--extra-rollouts changes the iteration's windows, so the stored repairs of {reads_repairs} "
                              "no longer apply: use start, bc_demos, filtered or LABEL-norepair variants, or --repair.")
@@ -262,6 +267,15 @@ def main(argv=None) -> int:
         return {"successes": st.successes, "episodes": st.episodes, "success_rate": st.success_rate,
                 "ci95": [lo, hi], "invalid": st.invalid}
 
+    def bc_windows(eps: list) -> LabeledWindows:  # plain BC on these episodes' windows (I = 1)
+        base = EpisodeWindows(eps, replace(window, indicator=1), vocab)
+        return LabeledWindows(base, torch.arange(len(base)), sampling_weight=extraction_sampling(cfg, base, None))
+
+    def fit(train, objective: str):
+        with tempfile.TemporaryDirectory() as tmp:  # a fresh fit each time (a kept directory would resume)
+            return train_policy(cfg, init, train, Path(tmp), objective, steps, policy_overrides)
+
+    demos = [e for e in succ if e[1].get("source") == "demo"]
     rows = []
     for name in variants:
         t0 = time.perf_counter()
@@ -287,13 +301,15 @@ def main(argv=None) -> int:
                 objective = "bc"
                 data = f"{int(demo.sum())} demo + {len(rep_idx)} {'repaired' if use_repair else 'failed'} windows"
                 gs = [1.0]
-            elif name in ("bc_demos", "filtered"):
-                eps = [e for e in succ if e[1].get("source") == "demo"] if name == "bc_demos" else succ
-                base = EpisodeWindows(eps, replace(window, indicator=1), vocab)
-                train = LabeledWindows(base, torch.arange(len(base)),
-                                       sampling_weight=extraction_sampling(cfg, base, None))
+            elif name in ("bc_demos", "filtered", "bc_all"):
+                eps = {"bc_demos": demos, "filtered": succ, "bc_all": succ + fail}[name]
+                train = bc_windows(eps)
                 objective, data = "bc", f"{len(eps)} episodes, {len(train)} windows"
                 gs = [1.0]
+            elif name == "contrast":
+                train, negative = bc_windows(demos), bc_windows(succ + fail)
+                objective, data = "bc", f"{len(demos)} demos vs {len(succ) + len(fail)} episodes"
+                gs = guidances
             else:
                 label = name.removesuffix("-norepair")
                 rel = relabels if not name.endswith("-norepair") else {"index": torch.zeros(0, dtype=torch.long),
@@ -313,9 +329,10 @@ def main(argv=None) -> int:
                 objective = "cfgrl"
                 data = f"{N} windows, {int(labels.indicator.sum())} with I = 1"
                 gs = guidances
-            with tempfile.TemporaryDirectory() as tmp:  # a fresh fit each time (a kept directory would resume)
-                policy = train_policy(cfg, init, train, Path(tmp), objective, steps, policy_overrides)
-            if args.branch_losses:
+            policy = fit(train, objective)
+            if name == "contrast":
+                policy = ContrastPolicy(policy, fit(negative, "bc"))
+            if args.branch_losses and name != "contrast":
                 losses = branch_losses(policy, all_set, groups)
                 print(f"{name}: flow-matching loss by window group and indicator: "
                       + ", ".join(f"{k} {v:.4f}" for k, v in losses.items()), flush=True)
