@@ -354,10 +354,12 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
         study.parse_variants("start,oracle")
     # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
     store_files = sorted(p.name for p in (out / "store").rglob("*"))
-    assert study.main([str(out), "--iteration", "1", "--variants", "filtered,outcome-norepair", "--extra-rollouts",
-                       "2", "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
+    assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",
+                       "2", "--episodes", "1", "--steps", "2", "--guidance", "2.0", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
     assert res["extra_rollouts"]["episodes"] == 2
+    assert [(r["variant"], r["guidance"]) for r in res["rows"]] == [("filtered", 1.0), ("contrast", 2.0)]
+    assert res["rows"][1]["data"].startswith(f"{_filtered_episodes(rows['bc_demos']['data'])} demos vs ")
     from dgacrl.eval.probe import load_iteration
 
     stored_succ = len(load_iteration(out, 1)[4])  # demos + the run's successful rollouts
