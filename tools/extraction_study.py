@@ -177,7 +177,8 @@ def main(argv=None) -> int:
                          "re-extracts from the previous stage (policy_init=previous) only.")
     cfg, models, info, guidance_start, succ, fail = load_iteration(run, k, cfg)
     window, vocab = info["window"], info["vocab"]
-    scratch = Path(tempfile.mkdtemp(prefix="extraction_study_"))
+    scratch_dir = tempfile.TemporaryDirectory(prefix="extraction_study_")  # removed when the tool exits
+    scratch = Path(scratch_dir.name)
     extra_stats = None
     if args.extra_rollouts:
         reads_repairs = [v for v in variants if v not in ("start", "bc_demos", "filtered", "bc_all", "contrast")
@@ -203,8 +204,11 @@ def main(argv=None) -> int:
                          for m in all_set.metas])[all_set.frame_episode]  # per window: demo / own success / failed
     groups = {g: torch.nonzero(kind == i).flatten() for i, g in enumerate(("demo", "own_success", "failed"))}
     relabels = torch.load(labels_path, weights_only=True)["relabels"]
+    # the cross-fitted V judges DGAC's repairs and the CFGRL labels; plain-BC variants do not need it
+    needs_values = args.repair is not None or bool(args.set) or args.repair_method != "dgac" or any(
+        v not in ("start", "bc_demos", "filtered", "bc_all", "contrast", "bc_repair", "bc_failed") for v in variants)
     crossfit = (crossfit_values(cfg, current, models, all_set, scratch if args.extra_rollouts else run / f"iter{k}")
-                if cfg.value_folds > 1 else None)
+                if cfg.value_folds > 1 and needs_values else None)
     repair_stats = None
     if args.repair is not None or args.set or args.repair_method != "dgac":
         dgac = cfg.dgac
