@@ -5,11 +5,13 @@ import shutil
 import threading
 import time
 from dataclasses import replace
+from types import SimpleNamespace
 
 import pytest
 
 from dgacrl.cli import main
 from dgacrl.config import ImproveConfig
+from dgacrl.data.experience import fingerprint_diff
 from dgacrl.improve.loop import Stages, adapt_cache_key, usable_cached
 from dgacrl.improve.run_files import cache_lock, read_json
 
@@ -41,6 +43,24 @@ def test_adaptation_cache_key_is_content_and_seed(tmp_path):
     assert adapt_cache_key(cfg, a) != adapt_cache_key(replace(cfg, seed=1), a)
     b.write_bytes(b"other weights")
     assert adapt_cache_key(cfg, a) != adapt_cache_key(cfg, b)
+
+
+def test_caches_and_the_store_are_keyed_by_the_simulation_version(tmp_path, monkeypatch):
+    """Data recorded by an older simulation (envs.SIM_VERSION) is neither reused from the cache nor mixed into a
+    resumed run's store."""
+    import dgacrl.envs
+    from dgacrl.improve.loop import _fingerprint, pretrain_cache_key
+
+    a = tmp_path / "models.pt"
+    a.write_bytes(b"pretrained weights")
+    cfg = ImproveConfig(out="unused")
+    info = {"config": SimpleNamespace(shapes=SimpleNamespace(history=15, chunk=10, token_dim=45, max_tokens=8,
+                                                             n_points=32))}
+    now = (pretrain_cache_key(cfg), adapt_cache_key(cfg, a), _fingerprint(cfg, info))
+    monkeypatch.setattr(dgacrl.envs, "SIM_VERSION", dgacrl.envs.SIM_VERSION + 1)
+    later = (pretrain_cache_key(cfg), adapt_cache_key(cfg, a), _fingerprint(cfg, info))
+    assert now[0] != later[0] and now[1] != later[1]
+    assert fingerprint_diff(now[2], later[2]) == [f"sim_version={now[2]['sim_version']} vs {later[2]['sim_version']}"]
 
 
 def test_cache_lock_serializes_runs_that_fill_one_entry(tmp_path):

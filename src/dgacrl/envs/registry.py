@@ -52,6 +52,12 @@ EMBODIMENTS: dict[str, Callable[[], Embodiment]] = {
     "hand": Hand,
     "stretch": Stretch,
 }
+#: version of what a simulated episode records (physics, tasks, observations, experts). Bump it with any change
+#: that makes episodes differ: the caches of recorded corpora and models (``improve/loop.py``) and a run's
+#: experience store are keyed by it, so data of an older simulation is never reused or mixed in silently.
+#: 1: up to the hand's smoothed mocap target; 2: the mocap target moves within each control step.
+SIM_VERSION = 2
+
 _ROBOT_NAMES = {"franka": "Franka", "hand": "Hand", "stretch": "Stretch"}
 
 

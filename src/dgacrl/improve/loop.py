@@ -274,9 +274,12 @@ def open_store(cfg: ImproveConfig, info: dict):
 
 
 def _fingerprint(cfg: ImproveConfig, info: dict) -> dict:
+    from dgacrl.envs import SIM_VERSION
+
     mc = info["config"]
     return {"task": cfg.task, "robot": cfg.robot, "history": mc.shapes.history, "chunk": mc.shapes.chunk,
-            "token_dim": mc.shapes.token_dim, "max_tokens": mc.shapes.max_tokens, "n_points": mc.shapes.n_points}
+            "token_dim": mc.shapes.token_dim, "max_tokens": mc.shapes.max_tokens, "n_points": mc.shapes.n_points,
+            "sim_version": SIM_VERSION}
 
 
 def _cache_key(*parts) -> str:
@@ -339,11 +342,12 @@ def usable_cached(bundle: Path) -> bool:
 def pretrain_cache_key(cfg: ImproveConfig) -> str:
     """Cache key of the human-pretrained bundle: the corpus (size, mixture) and the training settings, not
     the task or robot, so runs of every task share one model pretrained on one mixture (e.g. ``[all]``).
-    The Box-family default mixture keeps the key it had before the mixture was configurable."""
+    The Box-family default mixture adds nothing to it; ``SIM_VERSION`` (the simulation that records the corpus) does."""
     from dgacrl.config import RecordHumanConfig, parse_mixture
+    from dgacrl.envs import SIM_VERSION
 
     p = cfg.profile
-    parts = ["pretrain", p.human_episodes, p.pretrain_steps, p.batch_size, cfg.model]
+    parts = ["pretrain", p.human_episodes, p.pretrain_steps, p.batch_size, cfg.model, {"sim_version": SIM_VERSION}]
     mixture = cfg.human_mixture_weights()
     if mixture != parse_mixture(RecordHumanConfig().mixture):
         parts.append(sorted(mixture.items()))
@@ -377,10 +381,13 @@ def stage_adapt(cfg: ImproveConfig, pretrained: Path) -> Path:
 
 def adapt_cache_key(cfg: ImproveConfig, pretrained: Path) -> str:
     """Cache key of the adapted bundle: the pretrained bundle's *content* (not its path or mtime), the robot, the
-    adaptation budget and the training seed (adaptation trains with ``seed=cfg.seed``)."""
+    adaptation budget, the training seed (adaptation trains with ``seed=cfg.seed``) and ``SIM_VERSION`` (the robot
+    episodes it records)."""
+    from dgacrl.envs import SIM_VERSION
+
     p = cfg.profile
     return _cache_key("adapt", file_digest(pretrained), cfg.robot, p.adapt_episodes, p.adapt_steps, p.batch_size,
-                      cfg.seed)
+                      cfg.seed, {"sim_version": SIM_VERSION})
 
 
 def _fill_adapt_cache(cfg: ImproveConfig, pretrained: Path, root: Path) -> Path:
