@@ -116,6 +116,26 @@ def test_report_shows_the_bc_and_final_policies_on_the_same_seeds(pretrained, tm
     assert not (tmp_path / "off" / "videos").exists() and ".gif" not in (tmp_path / "off" / "report.md").read_text()
 
 
+def test_policy_videos_are_skipped_where_the_camera_cannot_render(pretrained, tmp_path, monkeypatch, caplog):
+    """Without an OpenGL backend the run goes on without videos (a warning says what to set); nothing is written, so
+    a resume on a machine that renders makes them."""
+    import logging
+
+    from dgacrl.config import ImproveConfig
+    from dgacrl.envs.manip_env import ManipulationEnv
+    from dgacrl.improve.loop import policy_videos
+
+    def no_gl(self, *args, **kwargs):
+        raise RuntimeError("gladLoadGL error")
+
+    monkeypatch.setattr(ManipulationEnv, "render_camera", no_gl)
+    cfg = ImproveConfig(out=str(tmp_path), gifs=1)
+    with caplog.at_level(logging.WARNING):
+        assert policy_videos(cfg, tmp_path, [("bc", pretrained, 1.0)]) == []
+    assert "policy videos skipped" in caplog.text and "MUJOCO_GL" in caplog.text and "gifs=0" in caplog.text
+    assert not (tmp_path / "videos").exists()
+
+
 @pytest.mark.parametrize("method", ["bc", "awr"])
 def test_baselines_share_the_loop(pretrained, tmp_path, method):
     res = _improve(pretrained, tmp_path / method, method)

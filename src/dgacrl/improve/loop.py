@@ -450,6 +450,14 @@ def policy_videos(cfg: ImproveConfig, out: Path, policies: list[tuple[str, Path,
     for label, bundle, guidance in policies:
         models, info = load_bundle(bundle)
         env = _env(cfg, info)
+        try:  # the videos are optional: a machine without an OpenGL backend gets the run without them
+            env.reset(seed=cfg.eval_seed)
+            env.unwrapped.render_camera(96, 128)
+        except Exception as err:  # noqa: BLE001 - MuJoCo's renderers raise several types (FatalError, RuntimeError, ...)
+            env.close()
+            log(f"policy videos skipped: the head camera cannot render here ({type(err).__name__}: {err}); set "
+                f"MUJOCO_GL to a backend this machine has (egl, osmesa, glfw) or gifs=0", logging.WARNING)
+            return []
         actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
         try:
             for seed in range(cfg.eval_seed, cfg.eval_seed + cfg.gifs):
