@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import tempfile
 import time
@@ -150,6 +151,8 @@ def main(argv=None) -> int:
                     help="add this many rollouts of the iteration's policy (next training seeds) to its data, in memory")
     ap.add_argument("--json", default=None, help="write the rows here")
     args = ap.parse_args(argv)
+    if not logging.getLogger().handlers:  # the package's progress lines ([improve] ...) on the console
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     variants = parse_variants(args.variants)
     policy_overrides = parse_overrides(args.policy_set)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -43,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=None, help="CFG weight (default: the iteration's)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if not logging.getLogger().handlers:  # the package's progress lines ([improve] ...) on the console
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     if args.first_seed < TUNE_SEED_BASE or args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
