@@ -66,6 +66,27 @@ def test_table_rows_of_the_controls_and_the_scorers(tmp_path):
     assert "| dgac (policy_init=previous, scorer=simulator) | 60.0" in table
 
 
+def test_table_curves_pool_the_seeds_per_stage(tmp_path):
+    """make_table --figure: each method's success per stage, pooled over its seeds, plotted."""
+    import tools.make_table as make_table
+
+    runs = []
+    for seed, (bc, it1, final) in enumerate([(2, 3, 4), (4, 5, 8)]):
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        res = {"task": "box", "robot": "franka", "method": "dgac", "seed": seed, "eval_episodes": 10,
+               "stages": {"bc": {"success_rate": bc / 10, "successes": bc, "episodes": 10},
+                          "iter1": {"success_rate": it1 / 10, "successes": it1, "episodes": 10, "rollouts": {}}},
+               "final": {"successes": final}}
+        (d / "results.json").write_text(json.dumps(res))
+        runs.append(d)
+    curves = make_table.stage_curves(runs)
+    assert curves == {("dgac", "box/franka"): {"bc": [6, 20], "iter1": [8, 20], "final": [12, 20]}}
+    png = tmp_path / "curves.png"
+    make_table.main([str(tmp_path), "--figure", str(png)])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_controls_in_a_multirun(pretrained, tmp_path):  # noqa: F811
     """``dgacrl improve -m method=bc_matched,filtered_bc``: the controls sweep under Hydra like the other methods."""
     from dgacrl.cli import main

@@ -197,6 +197,8 @@ def test_notebook_opens_a_run(pretrained, tmp_path):
     assert "dgac on box/franka" in text and "D_repair:" in text
     images = sum("image/png" in o.get("data", {}) for o in outputs)
     assert images >= 3, f"{images} inline figures"  # success curve, loss curve, advantages (+ the repair)
+    gifs = sum("image/gif" in o.get("data", {}) for o in outputs)
+    assert gifs == len(json.loads((out / "videos" / "videos.json").read_text())["videos"]) >= 2  # BC and final
 
 
 

@@ -1,11 +1,13 @@
 """Success table of finished ``dgacrl improve`` runs, like the paper's Tables 1–2.
 
-    python tools/make_table.py RUN_DIR [RUN_DIR ...] [--eval-seed S] [--out table.md]
+    python tools/make_table.py RUN_DIR [RUN_DIR ...] [--eval-seed S] [--out table.md] [--figure curves.png]
 
 Runs are grouped by (method, task/robot); each cell pools the final evaluations of its seeds
 (successes / episodes, with a 95% Wilson interval) and lists the per-seed rates. With ``--eval-seed``
 the ``eval_S.json`` of each run (``dgacrl eval``) is used instead of results.json's final block. Also
-accepts Hydra multirun directories (every sub-directory with a results.json).
+accepts Hydra multirun directories (every sub-directory with a results.json). ``--figure`` plots each method's
+success over the stages (BC, iterations, final), pooled over its seeds, with 95% Wilson intervals: the curve of
+every run's report.md, aggregated.
 """
 
 from __future__ import annotations
@@ -67,6 +69,53 @@ def row_label(res: dict) -> str:
     return res["method"] + (f" ({', '.join(variants)})" if variants else "")
 
 
+def stage_curves(runs: list[Path]) -> dict:
+    """``{(row label, task/robot): {stage: [successes, episodes]}}`` pooled over seeds; stages in run order, the
+    final evaluation last (``final``)."""
+    curves: dict = defaultdict(dict)
+    for run in runs:
+        res = json.loads((run / "results.json").read_text())
+        if "policy_init" not in res and (run / "stages.json").is_file():
+            res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
+        curve = curves[(row_label(res), f"{res['task']}/{res['robot']}")]
+        stages = [(s, v) for s, v in res["stages"].items() if "episodes" in v and "successes" in v]
+        stages.append(("final", {"successes": res["final"]["successes"], "episodes": res["eval_episodes"]}))
+        for stage, v in stages:
+            pooled = curve.setdefault(stage, [0, 0])
+            pooled[0] += int(v["successes"])
+            pooled[1] += int(v["episodes"])
+    return curves
+
+
+def plot_curves(curves: dict, path: str) -> str:
+    """One panel per task/robot, one line per method: pooled success per stage with its 95% Wilson interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({t for _, t in curves})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for (label, t), curve in sorted(curves.items()):
+            if t != task:
+                continue
+            names = list(curve)
+            rate = [100 * s / n for s, n in curve.values()]
+            ci = [wilson_interval(s, n) for s, n in curve.values()]
+            err = [[r - 100 * lo for r, (lo, _) in zip(rate, ci)], [100 * hi - r for r, (_, hi) in zip(rate, ci)]]
+            ax.errorbar(range(len(names)), rate, yerr=err, marker="o", capsize=3, label=label)
+            ax.set_xticks(range(len(names)), names)
+        ax.set_title(task)
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def render(cells: dict) -> str:
     tasks = sorted({t for _, t in cells})
     labels = {m for m, _ in cells}
@@ -93,11 +142,15 @@ def main(argv=None) -> str:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--eval-seed", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--figure", default=None, help="also write the success-over-stages curves here (PNG)")
     args = ap.parse_args(argv)
-    table = render(collect(find_runs(args.runs), args.eval_seed))
+    runs = find_runs(args.runs)
+    table = render(collect(runs, args.eval_seed))
     print(table)
     if args.out:
         Path(args.out).write_text(table + "\n")
+    if args.figure:
+        print(f"curves: {plot_curves(stage_curves(runs), args.figure)}")
     return table
 
 
