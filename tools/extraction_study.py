@@ -27,8 +27,9 @@ overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own st
 
 ``--extra-rollouts N`` adds N more rollouts of the iteration's policy (on the next training seeds of the iteration,
 after the run's own ``rollouts_per_iter``) to its data, in memory: what would more of the loop's own data be worth?
-It needs variants that do not read the run's stored repairs (``start``, ``bc_demos``, ``filtered``,
-``LABEL-norepair``) or ``--repair``; the cross-fitted V is then fitted anew outside the run.
+It needs variants that do not read the run's stored repairs (``start``, ``bc_demos``, ``filtered``, ``bc_all``,
+``contrast``, ``LABEL-norepair``) or ``--repair``; the cross-fitted V, where a variant needs it, is then fitted anew
+outside the run.
 
     python tools/extraction_study.py RUN --iteration 1 --variants start,filtered,paper,outcome \
         --episodes 50 --guidance 1.0,1.5 [--steps 3000] [--repair simulator --set dgac.delta_s=0] [--json OUT.json]
@@ -188,7 +189,8 @@ def main(argv=None) -> int:
                          and not v.endswith("-norepair")]
         if reads_repairs and args.repair is None and not args.set and args.repair_method == "dgac":
             raise SystemExit(f"--extra-rollouts changes the iteration's windows, so the stored repairs of {reads_repairs} "
-                             "no longer apply: use start, bc_demos, filtered or LABEL-norepair variants, or --repair.")
+                             "no longer apply: use start, bc_demos, filtered, bc_all, contrast or LABEL-norepair "
+                             "variants, or --repair.")
         if args.oracle is not None or args.compare_oracle:
             raise SystemExit("--extra-rollouts cannot be combined with --oracle / --compare-oracle (they read the "
                              "stored repairs' states).")
