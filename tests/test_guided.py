@@ -59,12 +59,18 @@ def test_the_best_scored_candidate_is_executed(failed):  # noqa: F811
     assert not torch.allclose(scorer.calls[0][0], scorer.calls[0][1])  # the candidates differ (their noise)
 
 
-def test_simulator_scorer_restores_the_state_and_scores_what_it_reached(failed):  # noqa: F811
+def _first_state(failed, seed: int = 5):  # noqa: F811
+    """``(models, info, env, iid, obs, history)`` at the first frame of the episode of ``seed``."""
     models, info, env, _ = failed
     iid = info["vocab"].id(env.unwrapped.instruction)
-    obs, _ = env.reset(seed=5)
+    obs, _ = env.reset(seed=seed)
     hist = LiveHistory(info["window"], iid, indicator=1)
     hist.push(obs)
+    return models, info, env, iid, obs, hist
+
+
+def test_simulator_scorer_restores_the_state_and_scores_what_it_reached(failed):  # noqa: F811
+    models, info, env, iid, obs, hist = _first_state(failed)
     H = info["window"].chunk
     wrist = torch.as_tensor(obs["wrist_state"], dtype=torch.float32)
     chunks = wrist.expand(3, H, 20).clone()
@@ -91,11 +97,7 @@ def test_simulator_scorer_restores_the_state_and_scores_what_it_reached(failed):
 
 
 def test_learned_scorer_shares_the_dynamics_noise_of_a_state(failed):  # noqa: F811
-    models, info, env, _ = failed
-    iid = info["vocab"].id(env.unwrapped.instruction)
-    obs, _ = env.reset(seed=5)
-    hist = LiveHistory(info["window"], iid, indicator=1)
-    hist.push(obs)
+    models, info, env, _, obs, hist = _first_state(failed)
     chunk = torch.as_tensor(obs["wrist_state"], dtype=torch.float32).expand(1, info["window"].chunk, 20)
     scorer = LearnedChunkScorer(models["dynamics"], models["value"], seed=0)
     s = scorer(hist.context(), chunk.expand(4, -1, -1).clone(), hist)

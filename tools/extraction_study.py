@@ -53,10 +53,14 @@ from dgacrl import keys
 from dgacrl.improve.advantage import LABELS
 
 
+#: variants that train on the iteration's episodes alone (no stored repair, no label): they work with --extra-rollouts
+EPISODE_VARIANTS = ("start", "bc_demos", "filtered", "bc_all", "contrast")
+
+
 def parse_variants(text: str) -> list[str]:
     """``"start,filtered,paper"`` -> the list, each checked (``ValueError`` names the valid ones)."""
     names = [v.strip() for v in text.split(",") if v.strip()]
-    valid = ("start", "bc_demos", "filtered", "bc_all", "contrast", "bc_repair", "bc_failed") + LABELS + tuple(f"{lab}-norepair" for lab in LABELS)
+    valid = EPISODE_VARIANTS + ("bc_repair", "bc_failed") + LABELS + tuple(f"{lab}-norepair" for lab in LABELS)
     bad = [v for v in names if v not in valid]
     if bad or not names:
         raise ValueError(f"unknown variant(s) {bad or text!r}; choose from {', '.join(valid)}.")
@@ -185,8 +189,7 @@ def main(argv=None) -> int:
     scratch = Path(scratch_dir.name)
     extra_stats = None
     if args.extra_rollouts:
-        reads_repairs = [v for v in variants if v not in ("start", "bc_demos", "filtered", "bc_all", "contrast")
-                         and not v.endswith("-norepair")]
+        reads_repairs = [v for v in variants if v not in EPISODE_VARIANTS and not v.endswith("-norepair")]
         if reads_repairs and args.repair is None and not args.set and args.repair_method == "dgac":
             raise SystemExit(f"--extra-rollouts changes the iteration's windows, so the stored repairs of {reads_repairs} "
                              "no longer apply: use start, bc_demos, filtered, bc_all, contrast or LABEL-norepair "
@@ -211,7 +214,7 @@ def main(argv=None) -> int:
     relabels = torch.load(labels_path, weights_only=True)["relabels"]
     # the cross-fitted V judges DGAC's repairs and the CFGRL labels; plain-BC variants do not need it
     needs_values = args.repair is not None or bool(args.set) or args.repair_method != "dgac" or any(
-        v not in ("start", "bc_demos", "filtered", "bc_all", "contrast", "bc_repair", "bc_failed") for v in variants)
+        v not in (*EPISODE_VARIANTS, "bc_repair", "bc_failed") for v in variants)
     crossfit = (crossfit_values(cfg, current, models, all_set, scratch if args.extra_rollouts else run / f"iter{k}")
                 if cfg.value_folds > 1 and needs_values else None)
     repair_stats = None

@@ -34,12 +34,18 @@ def find_runs(paths: list[str]) -> list[Path]:
     return runs
 
 
+def read_results(run: Path) -> dict:
+    """``run/results.json``, with ``policy_init`` from ``stages.json`` for runs from before results had it."""
+    res = json.loads((run / "results.json").read_text())
+    if "policy_init" not in res and (run / "stages.json").is_file():
+        res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
+    return res
+
+
 def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
     cells: dict = defaultdict(lambda: {"successes": 0, "episodes": 0, "per_seed": {}, "bc": []})
     for run in runs:
-        res = json.loads((run / "results.json").read_text())
-        if "policy_init" not in res and (run / "stages.json").is_file():  # runs from before results had it
-            res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
+        res = read_results(run)
         if eval_seed is not None:
             ev = json.loads((run / f"eval_{eval_seed}.json").read_text())
             succ, n = int(round(ev["success_rate"] * ev["episodes"])), ev["episodes"]
@@ -74,9 +80,7 @@ def stage_curves(runs: list[Path]) -> dict:
     final evaluation last (``final``)."""
     curves: dict = defaultdict(dict)
     for run in runs:
-        res = json.loads((run / "results.json").read_text())
-        if "policy_init" not in res and (run / "stages.json").is_file():
-            res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
+        res = read_results(run)
         curve = curves[(row_label(res), f"{res['task']}/{res['robot']}")]
         stages = [(s, v) for s, v in res["stages"].items() if "episodes" in v and "successes" in v]
         stages.append(("final", {"successes": res["final"]["successes"], "episodes": res["eval_episodes"]}))

@@ -17,7 +17,11 @@ from dgacrl.data.windows import LiveHistory, WindowConfig
 class PolicyActor:
     """``act(obs) -> [20]``: samples a chunk ``a_{t:t+H-1}`` every ``execute`` steps (receding horizon)
     and plays its first ``execute`` actions. ``guidance`` > 1 with ``indicator`` 1 is classifier-free
-    guidance towards I = 1 (CFGRL); ``guidance`` = 1 samples the conditional policy."""
+    guidance towards I = 1 (CFGRL); ``guidance`` = 1 samples the conditional policy. Subclasses that sample several
+    chunks per decision (``improve.guided.GuidedActor``) set ``n_candidates`` and override ``choose``."""
+
+    #: chunks sampled per decision (``sample_chunks``); ``choose`` picks the one played
+    n_candidates: int = 1
 
     def __init__(self, policy, window: WindowConfig, instruction_id: int, execute: int | None = None,
                  indicator: int | None = None, guidance: float = 1.0, steps: int | None = None, seed: int = 0):
@@ -41,13 +45,24 @@ class PolicyActor:
         self.history.push(obs)
         if not self._queue:
             td = self.history.context()
-            ctx = self.policy.encode(td)
-            ctx_uncond = self.policy.encode(td, indicator=2) if self.guidance != 1.0 else None
-            noise = torch.randn((1, self.history.cfg.chunk, 20), generator=self.generator)
-            chunk = self.policy.sample(ctx, noise=noise, steps=self.steps, guidance=self.guidance,
-                                       ctx_uncond=ctx_uncond)[0]
-            self._queue = list(chunk[: self.execute].cpu().numpy())
+            chunks = self.sample_chunks(td, self.n_candidates)
+            self._queue = list(chunks[self.choose(td, chunks), : self.execute].cpu().numpy())
         return self._queue.pop(0)
+
+    def sample_chunks(self, td, n: int) -> torch.Tensor:
+        """``[n, H, 20]`` chunks at the live context ``td [1]``: one noise draw ``[n, H, 20]`` from the actor's
+        generator, CFG ``guidance`` as configured."""
+        ctx = self.policy.encode(td)
+        ctx_uncond = self.policy.encode(td, indicator=2) if self.guidance != 1.0 else None
+        if n > 1:
+            ctx = self.policy.expand_context(ctx, n)
+            ctx_uncond = None if ctx_uncond is None else self.policy.expand_context(ctx_uncond, n)
+        noise = torch.randn((n, self.history.cfg.chunk, 20), generator=self.generator)
+        return self.policy.sample(ctx, noise=noise, steps=self.steps, guidance=self.guidance, ctx_uncond=ctx_uncond)
+
+    def choose(self, td, chunks: torch.Tensor) -> int:
+        """The index of the chunk of ``chunks [n, H, 20]`` to play: the plain policy samples one."""
+        return 0
 
 
 class ConstantActor:

@@ -24,15 +24,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dgacrl import keys
 from dgacrl.data.windows import LiveHistory, WindowConfig
 from dgacrl.dgac.candidates import score_candidates
 from dgacrl.eval.policy_actor import PolicyActor
+from dgacrl.improve.sim_scorer import Snapshot, check_can_snapshot, reached_values
 
 #: valid ``scorer`` names of ``make_chunk_scorer``
 CHUNK_SCORERS = ("learned", "simulator")
-#: the score of a candidate that made the simulator unstable (V's floor)
-INVALID_SCORE = -1.0
 
 
 class ChunkScorer(Protocol):
@@ -64,37 +62,17 @@ class SimulatorChunkScorer:
     own step. An analysis of simulation: a real robot cannot go back."""
 
     def __init__(self, env, value: nn.Module):
-        from dgacrl.improve.sim_scorer import check_can_snapshot
-
         check_can_snapshot(env, "simulator")
         self.env, self.base, self.value = env, env.unwrapped, value
 
-    @torch.no_grad()
     def __call__(self, td, chunks: Tensor, history: LiveHistory) -> Tensor:
-        snap, obs0 = self.base.snapshot(), history.frames[-1]
-        scores, reached = [], []
-        for chunk in chunks.numpy():
-            h = LiveHistory(history.cfg, history.instruction_id, history.indicator)
-            h.frames, obs, invalid = list(history.frames), obs0, False
-            for i, a in enumerate(chunk):
-                if i:
-                    h.push(obs)
-                obs, _, terminated, truncated, info = self.env.step(a)
-                invalid = bool(info[keys.INVALID])
-                if terminated or truncated or invalid:
-                    break
-            h.push(obs)
-            self.base.restore(snap)
-            if invalid:
-                scores.append(INVALID_SCORE)
-            else:
-                reached.append((len(scores), h.context()))
-                scores.append(float("nan"))
-        if reached:
-            v = self.value(torch.cat([ctx for _, ctx in reached])).float()
-            for (i, _), vi in zip(reached, v.tolist(), strict=True):
-                scores[i] = vi
-        return torch.tensor(scores, dtype=torch.float32)
+        # o_t as DGAC's simulator scorer restores a state: the history before o_t, and o_t
+        state = self.base.snapshot()
+        snap = Snapshot(state, list(history.frames[:-1]), history.frames[-1])
+        try:
+            return reached_values(self.env, self.value, history.cfg, history.instruction_id, snap, chunks.numpy())
+        finally:
+            self.base.restore(state)
 
 
 def make_chunk_scorer(name: str, value: nn.Module, dynamics: nn.Module | None = None, env=None, seed: int = 0,
@@ -126,8 +104,8 @@ class GuidedStats:
 
 class GuidedActor(PolicyActor):
     """``act(obs) -> [20]``: every ``execute`` steps samples ``n_candidates`` chunks ``[N, H, 20]`` from the
-    policy (one noise draw per candidate from the actor's generator; CFG ``guidance`` as ``PolicyActor``),
-    scores them with ``scorer`` and plays the first ``execute`` actions of the best."""
+    policy (``PolicyActor.sample_chunks``), scores them with ``scorer`` and plays the first ``execute`` actions of
+    the best (``choose``)."""
 
     def __init__(self, policy, window: WindowConfig, instruction_id: int, scorer: ChunkScorer, n_candidates: int = 16,
                  execute: int | None = None, indicator: int | None = 1, guidance: float = 1.0,
@@ -142,24 +120,11 @@ class GuidedActor(PolicyActor):
         super().reset(seed)
         self.stats = GuidedStats()
 
-    @torch.no_grad()
-    def act(self, obs: dict) -> np.ndarray:
-        self.history.push(obs)
-        if not self._queue:
-            N, H = self.n_candidates, self.history.cfg.chunk
-            td = self.history.context()
-            ctx = self.policy.expand_context(self.policy.encode(td), N)
-            ctx_uncond = (self.policy.expand_context(self.policy.encode(td, indicator=2), N)
-                          if self.guidance != 1.0 else None)
-            noise = torch.randn((N, H, 20), generator=self.generator)
-            chunks = self.policy.sample(ctx, noise=noise, steps=self.steps, guidance=self.guidance,
-                                        ctx_uncond=ctx_uncond).float()
-            if N > 1:
-                scores = self.scorer(td, chunks, self.history)
-                best = int(torch.nan_to_num(scores, nan=-float("inf")).argmax())
-                self.stats.margins.append(float(scores[best] - scores.nanmean()))
-            else:
-                best = 0
-            self.stats.decisions += 1
-            self._queue = list(chunks[best, : self.execute].cpu().numpy())
-        return self._queue.pop(0)
+    def choose(self, td, chunks: Tensor) -> int:
+        self.stats.decisions += 1
+        if len(chunks) == 1:
+            return 0
+        scores = self.scorer(td, chunks.float(), self.history)
+        best = int(torch.nan_to_num(scores, nan=-float("inf")).argmax())
+        self.stats.margins.append(float(scores[best] - scores.nanmean()))
+        return best

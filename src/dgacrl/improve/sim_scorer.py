@@ -79,6 +79,43 @@ class Snapshot:
     done: bool = False  # the episode ended at ``t`` (its last frame): nothing can be executed from it
 
 
+def play_chunk(env, window, instruction_id: int, snap: Snapshot, chunk: np.ndarray):
+    """Restore ``snap`` in ``env`` and play ``chunk [H, 20]`` open loop (stops where the episode ends). Returns
+    ``(history, obs, info, done)``: the live history (``window``, I = 1) including the reached ``obs``, its info, done."""
+    env.unwrapped.restore(snap.state)
+    history = LiveHistory(window, instruction_id, indicator=1)
+    history.frames = list(snap.frames)
+    obs, info, done = snap.obs, {keys.INVALID: False, keys.SUCCESS: False}, False
+    for a in chunk:
+        history.push(obs)
+        obs, _, terminated, truncated, info = env.step(a)
+        done = terminated or truncated or bool(info[keys.INVALID])
+        if done:
+            break
+    history.push(obs)
+    return history, obs, info, done
+
+
+@torch.no_grad()
+def reached_values(env, value: nn.Module, window, instruction_id: int, snap: Snapshot, chunks: np.ndarray) -> Tensor:
+    """``[N]``: V of the state each of ``chunks [N, H, 20]`` really reaches from ``snap`` (``play_chunk``), in one
+    batch; a chunk that made the simulator unstable scores ``INVALID_SCORE``. The env is left where the last
+    chunk took it."""
+    scores, reached = [], []
+    for chunk in chunks:
+        history, _, info, _ = play_chunk(env, window, instruction_id, snap, chunk)
+        if info[keys.INVALID]:
+            scores.append(INVALID_SCORE)
+            continue
+        reached.append((len(scores), history.context()))
+        scores.append(float("nan"))
+    if reached:
+        v = value(torch.cat([ctx for _, ctx in reached])).float()
+        for (i, _), vi in zip(reached, v.tolist(), strict=True):
+            scores[i] = vi
+    return torch.tensor(scores, dtype=torch.float32)
+
+
 class Replay:
     """Replays the episodes of ``dataset`` (windows of the experience store) from their seed with their
     recorded actions, one cursor at a time: ``at(episode, step)`` steps forward from the cursor (or resets
@@ -238,40 +275,18 @@ class SimulatorScorer:
 
     def score_state(self, snap: Snapshot, chunks: np.ndarray, seed: int) -> Tensor:
         """Scores ``[N]`` of the candidates ``chunks [N, H, 20]`` executed from ``snap``."""
-        reached, scores = [], []
+        if self.mode == "simulator":  # V of every really reached state, in one batch
+            return reached_values(self.env, self.value, self.dataset.cfg, self.instruction_id, snap, chunks)
+        scores = []
         for chunk in chunks:
             history, obs, info, done = self.execute(snap, chunk)
-            if info[keys.INVALID]:
-                scores.append(INVALID_SCORE)
-                continue
-            if self.mode == "simulator":
-                reached.append((len(scores), history.context()))
-                scores.append(float("nan"))
-            else:
-                scores.append(self.continue_policy(history, obs, info, done, seed))
-        if reached:  # V of every really reached state, in one batch
-            v = self.value(torch.cat([ctx for _, ctx in reached])).float()
-            for (i, _), vi in zip(reached, v.tolist(), strict=True):
-                scores[i] = vi
-        if self.mode == "rollout":
-            self._stats.successes.append(float(np.mean([s > 0 for s in scores])))
+            scores.append(INVALID_SCORE if info[keys.INVALID] else self.continue_policy(history, obs, info, done, seed))
+        self._stats.successes.append(float(np.mean([s > 0 for s in scores])))
         return torch.tensor(scores, dtype=torch.float32)
 
     def execute(self, snap: Snapshot, chunk: np.ndarray):
-        """Restore ``snap`` and play ``chunk [H, 20]`` open loop (stops where the episode ends). Returns
-        ``(history, obs, info, done)``: the live history including the reached ``obs``, its info, done."""
-        self.env.unwrapped.restore(snap.state)
-        history = LiveHistory(self.dataset.cfg, self.instruction_id, indicator=1)
-        history.frames = list(snap.frames)
-        obs, info, done = snap.obs, {keys.INVALID: False, keys.SUCCESS: False}, False
-        for a in chunk:
-            history.push(obs)
-            obs, _, terminated, truncated, info = self.env.step(a)
-            done = terminated or truncated or bool(info[keys.INVALID])
-            if done:
-                break
-        history.push(obs)
-        return history, obs, info, done
+        """``play_chunk`` in this scorer's env: ``(history, obs, info, done)``."""
+        return play_chunk(self.env, self.dataset.cfg, self.instruction_id, snap, chunk)
 
     def continue_policy(self, history: LiveHistory, obs: dict, info: dict, done: bool, seed: int) -> float:
         """The policy from the chunk's end to the episode's end (noise from ``seed``): ``γ^k r_T``, k steps."""
