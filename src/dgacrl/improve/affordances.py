@@ -27,6 +27,7 @@ from dgacrl.envs.tasks.interactions import (
     INTERACTIONS,
     PARAMETERS,
 )
+from dgacrl.envs.tasks.socks import SocksConfig
 
 #: categories whose body origin is at the bottom (a box's floor, a cabinet's base), not at the centre
 #: (read off every suite scene: the token position of these sits on the table or a floor)
@@ -39,6 +40,8 @@ OPEN_FROM_ABOVE = frozenset({"box", "basket", "drawer", "pan", "sink", "dustpan"
 #: the scenes of the Box family (Box and its atomic interactions share one scene and its ``AFFORDANCES``)
 BOX_SCENES = frozenset({"box", *INTERACTIONS})
 ARTICULATION = TOKEN_ARTICULATION  # index of the articulation state in an object token
+#: the drawer's geometry (the Socks drawer, the suite's only one): its pull tab is not a token of its own
+_DRAWER = SocksConfig()
 
 
 @dataclass(frozen=True)
@@ -249,9 +252,11 @@ class ContactGeometry:
     along the push direction), fingers opening across the direction; the cube is pushed with the closed
     hand ``cube_push_lift`` above its centre, the box with the open hand at its mid-height, articulated
     parts with the closed hand (a drawer at its front panel's mid-height, a hinged part at its free edge).
-    Press: the closed hand ``press_standoff`` above the part's top. Pull: the open hand
-    ``pull_depth`` below the top edge of the face (or the pull tab, a ``handle`` within ``handle_radius``
-    of a hinged part's free edge), fingers opening along the pull so they straddle it.
+    Press: the closed hand ``press_standoff`` above the part's top. Pull, sliding part (a drawer): the open
+    hand at the centre of its pull tab (``drawer_tab``), fingers opening across the pull so they straddle
+    the tab's thickness, as the ``open_drawer`` expert pinches it. Pull, hinged part: the open hand
+    ``pull_depth`` below the top of its pull tab (a ``handle`` within ``handle_radius`` of its free edge;
+    without one, of the free edge), fingers opening along the pull so they straddle it.
     """
 
     standoff: float = 0.04  # m between the object's face and the grasp point
@@ -259,10 +264,22 @@ class ContactGeometry:
     push_closure: Mapping[str, float] = field(default_factory=lambda: {"cube": 1.0, "box": 0.0})
     max_grasp_half: float = 0.04  # m; the open fingers span ~8 cm
     press_standoff: float = 0.01  # m above a button's top
-    pull_depth: float = 0.02  # m below the top edge of the gripped face
+    pull_depth: float = 0.02  # m below the top of a hinged part's pull tab (or of its free edge)
     handle_radius: float = 0.05  # m between a hinged part's free edge and its pull tab
     move_distance: float = 0.10  # m a "move" carries the object (its end must be in the workspace)
     blocker_margin: float = 0.01  # m a covering object's footprint is grown by
+    #: a drawer's pull tab (``SocksConfig``): a fin on the middle of the front panel, its top flush with the
+    #: panel's, sticking ``tab_length`` (m) out of it, ``tab_height`` (m) tall
+    tab_length: float = _DRAWER.tab_length
+    tab_height: float = _DRAWER.tab_height
+
+    def drawer_tab(self, obj: SceneObject, d_xy: np.ndarray) -> np.ndarray:
+        """[3] centre of the pull tab of drawer ``obj`` pulled out along the unit xy ``d_xy``, from its token
+        alone: on the face that leads the pull, centred across it, half the tab's length out of the face
+        and half its height below the panel's top (``SocksConfig.tab_center``: the token's half extent
+        along the pull is ``-face_offset``, its height ``drawer_face_height``)."""
+        xy = obj.centre[:2] + d_xy * (obj.support(d_xy) + self.tab_length / 2)
+        return np.array([*xy, obj.top - self.tab_height / 2])
 
 
 def instruction_of(task: str, task_kwargs: Mapping | None = None) -> str:

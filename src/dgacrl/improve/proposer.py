@@ -234,10 +234,8 @@ class AffordanceProposer:
         if kind == "slide":
             d = axis if grow else -axis  # the part's motion asked for
             touched = (obj.index,)
-            if aff.kind == "pull":  # grip the face that leads the motion at its top edge
-                d_xy = _unit(d[:2])
-                face = obj.centre[:2] + d_xy * obj.support(d_xy)
-                return (ContactTarget(np.array([*face, obj.top - g.pull_depth]), _along_yaw(d_xy), 0.0), touched)
+            if aff.kind == "pull":  # pinch the pull tab on the face that leads the motion, across its thickness
+                return ContactTarget(g.drawer_tab(obj, _unit(d[:2])), _across_yaw(d, obj.yaw), 0.0), touched
             standoff = g.press_standoff if aff.kind == "press" else g.standoff
             pos = obj.centre - d * (_support3(obj, d) + standoff)
             return ContactTarget(pos, _across_yaw(d, obj.yaw), 1.0), touched
