@@ -570,6 +570,38 @@ def test_value_relative_effector_reads_the_hand_relative_to_each_object() -> Non
     assert torch.allclose(both, torch.stack([v, v_moved], 1), atol=1e-5)
 
 
+def test_policy_relative_effector_reads_the_hand_relative_to_each_object() -> None:
+    """``policy.relative_effector``: added to a trained policy it predicts the same (zero-initialized); its
+    features are each frame's hand positions minus every token's position; trained weights make the context
+    depend on where the hand is relative to the objects."""
+    from dgacrl.improve.policy_update import with_policy_overrides
+
+    models, td = tiny_models()
+    base = models["policy"].eval()
+    rel_policy = with_policy_overrides(base, {"relative_effector": True}).eval()
+    rel_policy.fit_relative(td)
+    assert bool(rel_policy.rel_normalizer.fitted)
+    a_tau, tau = torch.randn(8, base.horizon, base.action_dim), torch.rand(8)
+    with torch.no_grad():
+        torch.testing.assert_close(rel_policy.denoise(a_tau, tau, rel_policy.encode(td, indicator=1)),
+                                   base.denoise(a_tau, tau, base.encode(td, indicator=1)))
+    wrist, tokens, _ = rel_policy._history(td)
+    rel = rel_policy.relative_features(tokens, wrist)
+    assert rel.shape == (*tokens.shape[:3], 8)
+    torch.testing.assert_close(rel[..., :3], wrist[:, :, None, :3] - tokens[..., :3])
+    with torch.no_grad():
+        rel_policy.rel_embed.fc2.weight.normal_(0.0, 0.2)
+    moved = td.clone()
+    moved[keys.HIST_WRIST][..., :3] += 0.05
+    with torch.no_grad():
+        c, c_moved = rel_policy.encode(td)[keys.CONTEXT], rel_policy.encode(moved)[keys.CONTEXT]
+        base_c, base_moved = base.encode(td)[keys.CONTEXT], base.encode(moved)[keys.CONTEXT]
+    # the visual tokens' inputs now change with the hand (without the feature only the wrist token's input does)
+    assert (c - c_moved).abs().max() > 0 and (base_c - base_moved).abs().max() > 0
+    with pytest.raises(ValueError, match="beyond the added ones"):
+        with_policy_overrides(base, {"width": base.cfg.width * 2})
+
+
 def test_value_point_frames_reads_only_the_last_frames() -> None:
     """``value.point_frames=1``: V of a state does not change when the points' earlier frames do."""
     models, td = tiny_models(value={"point_frames": 1})

@@ -4,9 +4,12 @@ with a warm-up").
 
     python tools/ema_warmup_check.py RUN --pretrained PRETRAINED/models.pt --ema-decay 0.999|null
         [--no-warmup] [--seed 0] [--steps 1000] [--episodes 300] [--first-seed 990100] [--json OUT]
+        [--policy-set relative_effector=true]
 
-``RUN``: a ``dgacrl improve`` run directory (its store holds the demos; its iteration 1 must exist);
-``PRETRAINED``: the bundle its BC stage started from (the run's pretraining cache entry).
+``RUN``: a ``dgacrl improve`` run directory (its store holds the demos: its BC stage must have begun);
+``PRETRAINED``: the bundle its BC stage started from (the run's pretraining cache entry). ``--policy-set``:
+``PolicyConfig`` switches that add zero-initialized parameters to the pretrained policy (e.g. the hands relative
+to each object, ``relative_effector``), trained in the BC stage.
 """
 
 from __future__ import annotations
@@ -24,12 +27,12 @@ import yaml
 def main(argv=None) -> int:
     from dgacrl.config import ProfileSchema
     from dgacrl.data.windows import EpisodeWindows
-    from dgacrl.eval.probe import load_iteration
-    from dgacrl.improve.loop import read_run
+    from dgacrl.improve.loop import open_store, read_run
     from dgacrl.improve.policy_update import train_policy
     from dgacrl.improve.rollouts import make_policy, record
     from dgacrl.improve.run_setup import rollout_env, task_instruction
     from dgacrl.seeds import TUNE_SEED_BASE
+    from dgacrl.train.bundle import load_bundle
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run")
@@ -41,6 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--first-seed", type=int, default=TUNE_SEED_BASE + 100)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--policy-set", action="append", default=[], help="PolicyConfig key=value added before BC")
     args = ap.parse_args(argv)
     if args.first_seed < TUNE_SEED_BASE or args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
@@ -51,16 +55,21 @@ def main(argv=None) -> int:
     cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init="previous", seed=args.seed,
                   trainer=replace(cfg.trainer, ema_decay=yaml.safe_load(args.ema_decay), ema_warmup=not args.no_warmup))
     cfg.validate()
-    cfg, _, info, _, succ, _ = load_iteration(run, 1, cfg)
-    demos = [e for e in succ if e[1].get("source") == "demo"]
+    overrides = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.policy_set)}
+    info = load_bundle(args.pretrained)[1]
+    store = open_store(cfg, info)
+    try:
+        demos = store.episodes("success", sources=("demo",), require=True)
+    finally:
+        store.close()
     windows = EpisodeWindows(demos, replace(info["window"], indicator=1), info["vocab"])
     with tempfile.TemporaryDirectory() as tmp:
-        policy = train_policy(cfg, Path(args.pretrained), windows, Path(tmp), "bc", args.steps)
+        policy = train_policy(cfg, Path(args.pretrained), windows, Path(tmp), "bc", args.steps, overrides)
     deployed = make_policy(policy, info, task_instruction(cfg), guidance=1.0, execute=cfg.execute)
     seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     _, st = record(rollout_env(cfg, info), deployed, seeds, "tune", desc="eval", workers=1, frames=False)
     res = {"run": str(run), "ema_decay": cfg.trainer.ema_decay, "ema_warmup": cfg.trainer.ema_warmup,
-           "seed": args.seed, "steps": args.steps, "demos": len(demos), "first_seed": args.first_seed,
+           "seed": args.seed, "steps": args.steps, "policy_overrides": overrides, "demos": len(demos), "first_seed": args.first_seed,
            "successes": st.successes, "episodes": st.episodes, "ci95": list(st.ci95)}
     print(json.dumps(res))
     if args.json:

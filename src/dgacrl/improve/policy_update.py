@@ -61,14 +61,23 @@ def extraction_indicator(cfg: ImproveConfig, indicator: torch.Tensor | None) -> 
     return torch.where(ind == 0, torch.full_like(ind, NULL_INDICATOR), ind)
 
 
+#: parameter prefixes of the PolicyConfig switches that ``with_policy_overrides`` may add to a trained policy
+ADDED_POLICY_PARAMETERS = ("indicator_time", "rel_embed", "rel_normalizer")
+
+
 def with_policy_overrides(policy, overrides: dict):
-    """``policy`` rebuilt with ``PolicyConfig`` fields ``overrides`` (e.g. ``indicator_in_time=True``), its weights
-    kept; the parameters the change adds keep their (zero) initialization. Any other mismatch raises."""
+    """``policy`` rebuilt with ``PolicyConfig`` fields ``overrides`` (e.g. ``indicator_in_time=True``,
+    ``relative_effector=True``), its weights kept; the parameters the change adds keep their (zero) initialization
+    (added normalizers are fitted by ``train_policy``). Any other mismatch raises."""
     from dataclasses import replace
 
     fresh = type(policy)(replace(policy.cfg, **overrides))
-    missing, unexpected = fresh.load_state_dict(policy.state_dict(), strict=False)
-    if unexpected or any(not k.startswith("indicator_time") for k in missing):
+    try:
+        missing, unexpected = fresh.load_state_dict(policy.state_dict(), strict=False)
+    except RuntimeError as err:  # a weight of another shape
+        raise ValueError(f"policy overrides {overrides} change weights beyond the added ones: "
+                         f"{str(err).splitlines()[-1].strip()}") from None
+    if unexpected or any(not k.startswith(ADDED_POLICY_PARAMETERS) for k in missing):
         raise ValueError(f"policy overrides {overrides} change weights beyond the added ones: missing {missing}, "
                          f"unexpected {unexpected}")
     return fresh
@@ -85,6 +94,9 @@ def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective
     if policy_overrides:
         models["policy"] = with_policy_overrides(models["policy"], policy_overrides)
     policy = models["policy"]
+    if policy.cfg.relative_effector and not bool(policy.rel_normalizer.fitted):  # added by an override
+        n = len(train_set)
+        policy.fit_relative(train_set.__getitems__(torch.randperm(n, generator=torch.Generator().manual_seed(0))[:4096]))
     if objective == "cfgrl":
         loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)
     elif objective == "awr":

@@ -128,6 +128,10 @@ class PolicyConfig(TransformerConfig):
     #: conditioning, on every action token and the memory), besides its context token; zero-initialized, so it
     #: starts as the same function (docs/deviations.md). False: the paper's context token only.
     indicator_in_time: bool = False
+    #: not in the paper: every visual token of the context also gets, MLP-embedded, the measured hands' positions
+    #: relative to that token's object and the closures (as ``value.relative_effector``); zero-initialized, so a
+    #: policy pretrained without it starts as the same function (models/policy.py; docs/deviations.md)
+    relative_effector: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()

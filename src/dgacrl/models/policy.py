@@ -9,7 +9,9 @@ Conditioning sequence (encoder input, ``Lc = P + P*Lz + [1] + 1`` tokens with ``
       | language (if configured) | improvement indicator I in {0, 1, 2=null} ]
 
 each linearly projected (the wrist state is normalized with the action normalizer: same 20-D layout), plus
-learned positional embeddings, then ``enc_layers`` self-attention blocks -> the context ``h_t``
+learned positional embeddings (with ``relative_effector``, not in the paper, each visual token of frame k also
+gets ``MLP(s_k's hand positions - the token's position, closures)``: where the gripper is relative to *this*
+object is one input instead of a difference of world-frame vectors), then ``enc_layers`` self-attention blocks -> the context ``h_t``
 (``keys.CONTEXT`` / ``keys.CONTEXT_MASK``). The context does not depend on the flow time, so DGAC and
 classifier-free guidance encode each context once per sample and reuse it at every Euler step.
 
@@ -33,8 +35,9 @@ from torch import Tensor, nn
 from dgacrl import keys
 from dgacrl.models import flow
 from dgacrl.models.config import PolicyConfig
+from dgacrl.models.dynamics import RELATIVE_FEATURES, relative_action_features
 from dgacrl.models.language import LanguageEmbedding
-from dgacrl.models.layers import LearnedPositions, Normalizer, TimestepEmbedder, TransformerBlock, init_linear
+from dgacrl.models.layers import MLP, LearnedPositions, Normalizer, TimestepEmbedder, TransformerBlock, init_linear
 
 NULL_INDICATOR = 2  # I = null: unconditional (classifier-free guidance dropout)
 NUM_INDICATORS = 3  # I in {0, 1, null}
@@ -72,6 +75,9 @@ class FlowPolicy(nn.Module):
         self.token_normalizer = Normalizer(s.token_dim)
         self.wrist_in = nn.Linear(s.action_dim, W)
         self.token_in = nn.Linear(s.token_dim, W)
+        if cfg.relative_effector:
+            self.rel_normalizer = Normalizer(RELATIVE_FEATURES)
+            self.rel_embed = MLP(RELATIVE_FEATURES, W, W)
         self.language = LanguageEmbedding(W, s.vocab_size, s.lang_dim)
         self.indicator = nn.Embedding(NUM_INDICATORS, W)
         self.indicator_time = nn.Embedding(NUM_INDICATORS, W) if cfg.indicator_in_time else None
@@ -94,6 +100,9 @@ class FlowPolicy(nn.Module):
             nn.init.zeros_(self.indicator_time.weight)
         nn.init.zeros_(self.head.weight)  # x_hat = 0 (the mean action) at initialization
         nn.init.zeros_(self.head.bias)
+        if cfg.relative_effector:  # enabling it on a pretrained policy starts from the same function
+            nn.init.zeros_(self.rel_embed.fc2.weight)
+            nn.init.zeros_(self.rel_embed.fc2.bias)
 
     # --- normalization ---------------------------------------------------------------------------------
     @torch.no_grad()
@@ -101,6 +110,22 @@ class FlowPolicy(nn.Module):
         """Fit action (and wrist) and visual-token statistics on a batch of training windows."""
         self.action_normalizer.fit(td[keys.ACTION_CHUNK], td.get(keys.ACTION_MASK, None))
         self.token_normalizer.fit(td[keys.HIST_TOKENS], td[keys.HIST_TOKEN_MASK])
+        self.fit_relative(td)
+
+    @torch.no_grad()
+    def fit_relative(self, td: TensorDictBase) -> None:
+        """Fit only the ``relative_effector`` features' statistics (e.g. after enabling it on a pretrained policy)."""
+        if self.cfg.relative_effector:
+            wrist, tokens, tmask = self._history(td)
+            self.rel_normalizer.fit(self.relative_features(tokens, wrist), tmask)
+
+    @staticmethod
+    def relative_features(tokens: Tensor, wrist: Tensor) -> Tensor:
+        """``z [B, P, Lz, D], s [B, P, 20] -> [B, P, Lz, 8]``: each hand's position relative to every token's
+        object (the token's position, ``z[..., :3]``) and its closure, per frame."""
+        B, P, Lz = tokens.shape[:3]
+        rel = relative_action_features(wrist.reshape(B * P, 1, -1), tokens[..., :3].reshape(B * P, Lz, 3))
+        return rel.reshape(B, P, Lz, RELATIVE_FEATURES)
 
     # --- context h_t ---------------------------------------------------------------------------------
     def _history(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
@@ -124,8 +149,10 @@ class FlowPolicy(nn.Module):
         if indicator is None:
             indicator = td.get(keys.INDICATOR, None)
         ind = indicator_tensor(NULL_INDICATOR if indicator is None else indicator, B, wrist.device)
-        parts = [self.wrist_in(self.action_normalizer.normalize(wrist)),
-                 self.token_in(self.token_normalizer.normalize(tokens)).flatten(1, 2)]
+        z = self.token_in(self.token_normalizer.normalize(tokens))  # [B, P, Lz, W]
+        if self.cfg.relative_effector:
+            z = z + self.rel_embed(self.rel_normalizer.normalize(self.relative_features(tokens, wrist)))
+        parts = [self.wrist_in(self.action_normalizer.normalize(wrist)), z.flatten(1, 2)]
         masks = [wrist.new_ones(wrist.shape[:2], dtype=torch.bool), tmask.flatten(1, 2).to(torch.bool)]
         if self.language.enabled:
             parts.append(self.language(td)[:, None])

@@ -13,6 +13,7 @@ policy:
   mlp_ratio: 4.0
   dropout: 0.0
   policy_history: 1  # frames of hist_* read by the policy (paper: 1 for robots, 15 for human pretraining)
+  relative_effector: true  # hands relative to each object per visual token (docs/deviations.md; false: the paper's)
   flow_steps: 10
 dynamics:
   layers: 4

@@ -13,6 +13,7 @@ policy:
   dropout: 0.1       # not in paper
   policy_history: 15 # human pretraining; robot policy training uses 1 (override policy.policy_history=1)
   flow_steps: 10     # not in paper
+  relative_effector: true  # not in paper: hands relative to each object per visual token (docs/deviations.md)
 dynamics:
   layers: 16
   heads: 12
