@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import torch
 
 from dgacrl.config import ProfileSchema
@@ -64,6 +65,30 @@ def test_table_rows_of_the_controls_and_the_scorers(tmp_path):
     assert "| filtered_bc (policy_init=previous) | 30.0" in table
     assert "| dgac (policy_init=previous) | 40.0" in table
     assert "| dgac (policy_init=previous, scorer=simulator) | 60.0" in table
+
+
+def test_table_bc_stage_row_pools_each_seeds_bc_stage_once(tmp_path):
+    """make_table --bc-stage: a 'bc (BC stage)' row from the loop runs' BC stages evaluated like their final
+    policy; two runs of one seed count their shared BC stage once; a stage of fewer episodes is left out."""
+    import tools.make_table as make_table
+
+    def run(name, method, seed, bc, final, stage_episodes=10):
+        d = tmp_path / name
+        d.mkdir()
+        res = {"task": "box", "robot": "franka", "method": method, "seed": seed, "eval_episodes": 10,
+               "stages": {"bc": {"success_rate": bc / stage_episodes, "successes": bc, "episodes": stage_episodes}},
+               "final": {"successes": final}}
+        (d / "results.json").write_text(json.dumps(res))
+        return str(d)
+
+    runs = [run("a", "dgac", 0, 5, 6), run("b", "filtered_bc", 0, 5, 8), run("c", "dgac", 1, 7, 7),
+            run("d", "dgac", 2, 2, 3, stage_episodes=5)]
+    table = make_table.main([*runs, "--bc-stage"])
+    assert "| bc (BC stage) | 60.0 [" in table and "(12/20; seeds: 50, 70)" in table
+    assert table.index("bc (BC stage)") < table.index("| dgac")
+    assert "bc (BC stage)" not in make_table.main(runs)
+    with pytest.raises(SystemExit, match="BC stages of seed 0 differ"):
+        make_table.main([*runs, run("e", "awr", 0, 9, 9), "--bc-stage"])
 
 
 def test_table_curves_pool_the_seeds_per_stage(tmp_path):

@@ -1,13 +1,17 @@
 """Success table of finished ``dgacrl improve`` runs, like the paper's Tables 1–2.
 
     python tools/make_table.py RUN_DIR [RUN_DIR ...] [--eval-seed S] [--out table.md] [--figure curves.png]
+        [--bc-stage]
 
 Runs are grouped by (method, task/robot); each cell pools the final evaluations of its seeds
 (successes / episodes, with a 95% Wilson interval) and lists the per-seed rates. With ``--eval-seed``
 the ``eval_S.json`` of each run (``dgacrl eval``) is used instead of results.json's final block. Also
 accepts Hydra multirun directories (every sub-directory with a results.json). ``--figure`` plots each method's
 success over the stages (BC, iterations, final), pooled over its seeds, with 95% Wilson intervals: the curve of
-every run's report.md, aggregated.
+every run's report.md, aggregated. ``--bc-stage`` adds the row ``bc (BC stage)``: each loop run's BC stage
+where it was evaluated on as many episodes as the final policy (``profile.stage_eval_episodes`` =
+``profile.eval_episodes``; the same evaluation seeds) — what ``method=bc`` with that seed gives, without running it;
+runs of one seed share their BC stage, which is counted once.
 """
 
 from __future__ import annotations
@@ -42,10 +46,34 @@ def read_results(run: Path) -> dict:
     return res
 
 
-def collect(runs: list[Path], eval_seed: int | None = None) -> dict:
+#: the row of the loop runs' BC stages (``--bc-stage``)
+BC_STAGE_ROW = "bc (BC stage)"
+
+
+def add_bc_stage(cells: dict, res: dict, run: Path) -> None:
+    """Count ``res``'s BC stage in the ``BC_STAGE_ROW`` cell of its task when it was evaluated like the final policy;
+    a seed already counted must agree (runs of one seed and settings share their BC stage)."""
+    bc = res["stages"].get("bc", {})
+    if res["method"] == "bc" or bc.get("episodes") != res["eval_episodes"]:
+        return
+    cell = cells[(BC_STAGE_ROW, f"{res['task']}/{res['robot']}")]
+    rate = bc["successes"] / bc["episodes"]
+    if res["seed"] in cell["per_seed"]:
+        if cell["per_seed"][res["seed"]] != rate:
+            raise SystemExit(f"make_table: the BC stages of seed {res['seed']} differ ({run} has {rate:.2f}): pass "
+                             "runs of one setting, or leave out --bc-stage.")
+        return
+    cell["successes"] += bc["successes"]
+    cell["episodes"] += bc["episodes"]
+    cell["per_seed"][res["seed"]] = rate
+
+
+def collect(runs: list[Path], eval_seed: int | None = None, bc_stage: bool = False) -> dict:
     cells: dict = defaultdict(lambda: {"successes": 0, "episodes": 0, "per_seed": {}, "bc": []})
     for run in runs:
         res = read_results(run)
+        if bc_stage and eval_seed is None:
+            add_bc_stage(cells, res, run)
         if eval_seed is not None:
             ev = json.loads((run / f"eval_{eval_seed}.json").read_text())
             succ, n = int(round(ev["success_rate"] * ev["episodes"])), ev["episodes"]
@@ -123,7 +151,8 @@ def plot_curves(curves: dict, path: str) -> str:
 def render(cells: dict) -> str:
     tasks = sorted({t for _, t in cells})
     labels = {m for m, _ in cells}
-    methods = [m for m in METHODS if m in labels] + sorted(m for m in labels if m not in METHODS)
+    methods = ([BC_STAGE_ROW] if BC_STAGE_ROW in labels else []) + [m for m in METHODS if m in labels] + sorted(
+        m for m in labels if m not in METHODS and m != BC_STAGE_ROW)
     head = "| method | " + " | ".join(tasks) + " |"
     lines = [head, "|" + "---|" * (len(tasks) + 1)]
     for m in methods:
@@ -147,9 +176,14 @@ def main(argv=None) -> str:
     ap.add_argument("--eval-seed", type=int, default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--figure", default=None, help="also write the success-over-stages curves here (PNG)")
+    ap.add_argument("--bc-stage", action="store_true",
+                    help="add the loop runs' BC stages as a 'bc' row (where evaluated like the final policy)")
     args = ap.parse_args(argv)
+    if args.bc_stage and args.eval_seed is not None:
+        raise SystemExit("make_table: --bc-stage reads the runs' own BC-stage evaluations; it cannot be combined "
+                         "with --eval-seed.")
     runs = find_runs(args.runs)
-    table = render(collect(runs, args.eval_seed))
+    table = render(collect(runs, args.eval_seed, args.bc_stage))
     print(table)
     if args.out:
         Path(args.out).write_text(table + "\n")
