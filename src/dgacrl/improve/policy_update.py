@@ -95,8 +95,8 @@ def train_policy(cfg: ImproveConfig, init: Path, train_set, out: Path, objective
         models["policy"] = with_policy_overrides(models["policy"], policy_overrides)
     policy = models["policy"]
     if policy.cfg.relative_effector and not bool(policy.rel_normalizer.fitted):  # added by an override
-        n = len(train_set)
-        policy.fit_relative(train_set.__getitems__(torch.randperm(n, generator=torch.Generator().manual_seed(0))[:4096]))
+        pick = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(0))[:4096]
+        policy.fit_relative(train_set.__getitems__(pick))
     if objective == "cfgrl":
         loss = FlowBCLoss(policy, indicator_dropout=cfg.cfgrl.p_uncond)
     elif objective == "awr":
