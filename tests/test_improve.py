@@ -397,3 +397,9 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                      "--json", str(check)]) == 0
     res = json.loads(check.read_text())
     assert res["ema_decay"] == 0.999 and res["ema_warmup"] and res["episodes"] == 1 and res["first_seed"] >= TUNE_SEED_BASE
+    assert ema.main([str(out), "--pretrained", str(pretrained), "--steps", "2", "--episodes", "1", "--demos", "1",
+                     "--policy-set", "indicator_in_time=true", "--json", str(check)]) == 0
+    res = json.loads(check.read_text())
+    assert res["demos"] == 1 and res["policy_overrides"] == {"indicator_in_time": True}
+    with pytest.raises(SystemExit, match="--demos must be"):
+        ema.main([str(out), "--pretrained", str(pretrained), "--demos", "0"])

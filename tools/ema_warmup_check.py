@@ -4,12 +4,13 @@ with a warm-up").
 
     python tools/ema_warmup_check.py RUN --pretrained PRETRAINED/models.pt --ema-decay 0.999|null
         [--no-warmup] [--seed 0] [--steps 1000] [--episodes 300] [--first-seed 990100] [--json OUT]
-        [--policy-set relative_effector=true]
+        [--policy-set relative_effector=true] [--demos N]
 
 ``RUN``: a ``dgacrl improve`` run directory (its store holds the demos: its BC stage must have begun);
 ``PRETRAINED``: the bundle its BC stage started from (the run's pretraining cache entry). ``--policy-set``:
 ``PolicyConfig`` switches that add zero-initialized parameters to the pretrained policy (e.g. the hands relative
-to each object, ``relative_effector``), trained in the BC stage.
+to each object, ``relative_effector``), trained in the BC stage. ``--demos N``: BC on the run's first N demos
+only (how BC scales with the demo budget).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=TUNE_SEED_BASE + 100)
     ap.add_argument("--json", default=None)
     ap.add_argument("--policy-set", action="append", default=[], help="PolicyConfig key=value added before BC")
+    ap.add_argument("--demos", type=int, default=None, help="BC on the first N of the run's demos (default: all)")
     args = ap.parse_args(argv)
     if args.first_seed < TUNE_SEED_BASE or args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
@@ -62,6 +64,10 @@ def main(argv=None) -> int:
         demos = store.episodes("success", sources=("demo",), require=True)
     finally:
         store.close()
+    if args.demos is not None:
+        if not 1 <= args.demos <= len(demos):
+            raise SystemExit(f"--demos must be in 1..{len(demos)} (the run's demos), got {args.demos}.")
+        demos = demos[: args.demos]
     windows = EpisodeWindows(demos, replace(info["window"], indicator=1), info["vocab"])
     with tempfile.TemporaryDirectory() as tmp:
         policy = train_policy(cfg, Path(args.pretrained), windows, Path(tmp), "bc", args.steps, overrides)
