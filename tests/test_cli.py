@@ -90,3 +90,15 @@ def test_the_package_prints_only_command_output():
                     for node in ast.walk(ast.parse(path.read_text()))
                     if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "print")
     assert prints == ["cli.py"] + ["eval/expert_jobs.py"] * 3, prints
+
+
+def test_tool_assignments_are_read_as_yaml():
+    """The tools' ``--policy-set`` / ``--trainer-set`` / ``--set`` items: YAML values, the last one wins, clear errors."""
+    from dgacrl.config import parse_assignments
+
+    got = parse_assignments(["relative_effector=true", "ema_decay=0.999", "steps=3", "x=null", "l=[1, 2]", "steps=4"])
+    assert got == {"relative_effector": True, "ema_decay": 0.999, "steps": 4, "x": None, "l": [1, 2]}
+    assert parse_assignments(["name=a=b"]) == {"name": "a=b"}
+    for bad in ("ema_decay", "=3"):
+        with pytest.raises(ValueError, match="is not KEY=VALUE"):
+            parse_assignments([bad])

@@ -26,7 +26,7 @@ import yaml
 
 
 def main(argv=None) -> int:
-    from dgacrl.config import ProfileSchema
+    from dgacrl.config import ProfileSchema, parse_assignments
     from dgacrl.data.windows import EpisodeWindows
     from dgacrl.improve.loop import open_store, read_run
     from dgacrl.improve.policy_update import train_policy
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init="previous", seed=args.seed,
                   trainer=replace(cfg.trainer, ema_decay=yaml.safe_load(args.ema_decay), ema_warmup=not args.no_warmup))
     cfg.validate()
-    overrides = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.policy_set)}
+    overrides = parse_assignments(args.policy_set)
     info = load_bundle(args.pretrained)[1]
     store = open_store(cfg, info)
     try:

@@ -47,9 +47,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-import yaml
 
 from dgacrl import keys
+from dgacrl.config import parse_assignments
 from dgacrl.improve.advantage import LABELS
 
 
@@ -65,11 +65,6 @@ def parse_variants(text: str) -> list[str]:
     if bad or not names:
         raise ValueError(f"unknown variant(s) {bad or text!r}; choose from {', '.join(valid)}.")
     return names
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """``["key=value", ...]`` (``--policy-set`` / ``--trainer-set`` / ``--cfgrl-set``) -> ``{key: YAML value}``."""
-    return {k: yaml.safe_load(v) for k, _, v in (s.partition("=") for s in items)}
 
 
 def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, seed: int = 0) -> dict:
@@ -160,7 +155,7 @@ def main(argv=None) -> int:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     variants = parse_variants(args.variants)
-    policy_overrides = parse_overrides(args.policy_set)
+    policy_overrides = parse_assignments(args.policy_set)
     if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
 
@@ -172,8 +167,8 @@ def main(argv=None) -> int:
                   demo_fraction=args.demo_fraction, repair_fraction=args.repair_fraction,
                   # the run's own trainer settings where it recorded them (runs before they were: the defaults)
                   trainer=replace(cfg.trainer, **{**(stored.get("settings") or {}).get("trainer", {}),
-                                                  **parse_overrides(args.trainer_set)}),
-                  cfgrl=replace(cfg.cfgrl, **parse_overrides(args.cfgrl_set)))
+                                                  **parse_assignments(args.trainer_set)}),
+                  cfgrl=replace(cfg.cfgrl, **parse_assignments(args.cfgrl_set)))
     cfg.validate()
     labels_path = run / f"iter{k}" / "labels.pt"
     if not labels_path.is_file():
@@ -220,11 +215,10 @@ def main(argv=None) -> int:
     repair_stats = None
     if args.repair is not None or args.set or args.repair_method != "dgac":
         dgac = cfg.dgac
-        for item in args.set:
-            key, _, val = item.partition("=")
+        for key, val in parse_assignments(args.set).items():
             if not key.startswith("dgac.") or not hasattr(dgac, key[5:]):
-                raise SystemExit(f"--set {item!r}: only dgac.* settings (DGACSchema fields) can be set.")
-            dgac = replace(dgac, **{key[5:]: yaml.safe_load(val)})
+                raise SystemExit(f"--set {key}=...: only dgac.* settings (DGACSchema fields) can be set.")
+            dgac = replace(dgac, **{key[5:]: val})
         if args.repair is not None:
             dgac = replace(dgac, scorer=args.repair)
         cfg = replace(cfg, dgac=dgac)

@@ -37,11 +37,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from scipy.stats import rankdata
 from torch import nn
 
 from dgacrl import keys
+from dgacrl.config import parse_assignments
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac.candidates import predicted_wrist
@@ -200,11 +200,7 @@ def main(argv=None) -> int:
     rows.append((f"init ({args.init}), no fine-tuning", figures(score(init_models["value"], records, "reached"),
                                                                  score(init_models["value"], records, "predicted"),
                                                                  success)))
-    overrides = {}
-    for group in args.set:
-        for kv in group.split(","):
-            k, v = kv.split("=", 1)
-            overrides[k] = yaml.safe_load(v)  # true / 1 / 0.5 / null as YAML reads them
+    overrides = parse_assignments([kv for group in args.set for kv in group.split(",")])
     if args.wrist_variants:
         rows += wrist_variants(models["value"], records, success)
     if args.feature_baseline:

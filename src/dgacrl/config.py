@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import yaml
 from hydra.core.config_store import ConfigStore
 
 from dgacrl.seeds import EVAL_SEED_BASE
@@ -301,6 +302,19 @@ class RecordHumanConfig:
             else:
                 entries.append(entry)
         return parse_mixture(entries)
+
+
+def parse_assignments(items: list[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` (the tools' ``--policy-set`` / ``--trainer-set`` / ``--set`` options) ->
+    ``{key: value}``, each value read as YAML (``true`` / ``3`` / ``0.5`` / ``null`` / ``[a, b]``); a later
+    assignment of a key wins. ``ValueError`` names an item without ``=`` or with an empty key."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{item!r} is not KEY=VALUE (e.g. 'ema_decay=0.999').")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
 
 
 def parse_mixture(entries: list[str]) -> dict[str, float]:
