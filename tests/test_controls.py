@@ -91,6 +91,43 @@ def test_table_bc_stage_row_pools_each_seeds_bc_stage_once(tmp_path):
         make_table.main([*runs, run("e", "awr", 0, 9, 9), "--bc-stage"])
 
 
+def test_suite_table_has_an_average_and_labels_the_human_corpus(tmp_path):
+    """The suite table (issue 14): one column per task/robot, the average over tasks for the rows that have every
+    task, and a run pretrained on another human corpus (``human_mixture``) in a row of its own."""
+    import tools.make_table as make_table
+
+    def run(name, task, robot, method, successes, mixture=None):
+        d = tmp_path / name
+        d.mkdir()
+        res = {"task": task, "robot": robot, "method": method, "seed": 0, "eval_episodes": 10,
+               "human_mixture": mixture, "stages": {"bc": {"success_rate": 0.1}}, "final": {"successes": successes}}
+        (d / "results.json").write_text(json.dumps(res))
+
+    run("a", "box", "franka", "bc", 4, ["all"])
+    run("b", "socks", "stretch", "bc", 2, ["all"])
+    run("c", "box", "franka", "dgac", 8, ["all"])
+    run("d", "socks", "stretch", "dgac", 6, ["all"])
+    run("e", "box", "franka", "dgac", 5)
+    table = make_table.main([str(tmp_path)])
+    lines = table.splitlines()
+    assert lines[0] == "| method | box/franka | socks/stretch | average |"
+    assert lines[2].startswith("| bc (human_mixture=[all]) | 40.0") and lines[2].endswith("| 30.0 |")
+    assert lines[3].startswith("| dgac | 50.0") and lines[3].endswith("| — | — (1 of 2 tasks) |")
+    assert lines[4].startswith("| dgac (human_mixture=[all]) | 80.0") and lines[4].endswith("| 70.0 |")
+
+
+def test_improve_robot_auto_is_the_tasks_robot():
+    """``robot=auto`` (the default) resolves to the task's robot, so a multirun over tasks needs no pairing."""
+    from dgacrl.config import ImproveConfig
+
+    assert ImproveConfig(out="x").robot == "franka"
+    assert ImproveConfig(task="sweep", out="x").robot == "franka"
+    assert ImproveConfig(task="socks", out="x").robot == "stretch"
+    assert ImproveConfig(task="socks", robot="hand", out="x").robot == "hand"
+    with pytest.raises(ValueError, match="Unknown task='fly'"):
+        ImproveConfig(task="fly", out="x").validate()
+
+
 def test_table_curves_pool_the_seeds_per_stage(tmp_path):
     """make_table --figure: each method's success per stage, pooled over its seeds, plotted."""
     import tools.make_table as make_table

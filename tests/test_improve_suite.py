@@ -24,19 +24,18 @@ FAST = [*TINY, *PROFILE, "profile.human_episodes=3", "profile.pretrain_steps=2",
         "dgac.delta_v=2.0", "dgac.delta_s=0.0"]
 
 
-def _improve(root, task, robot, *extra):
-    out = root / f"{task}_{robot}"
-    main(["improve", f"task={task}", f"robot={robot}", "method=dgac", f"out={out}", f"cache={root / 'cache'}",
-          f"hydra.run.dir={out}/hydra", *FAST, *extra])
-    return out, json.loads((out / "results.json").read_text())
-
-
 @pytest.fixture(scope="module")
 def suite_runs(tmp_path_factory):
-    """Sweep on the Franka, then Table on the Stretch, with one cache: the second run reuses the model
-    the first one recorded and pretrained."""
+    """The suite table's command (docs/improvement.md) on two tasks: one Hydra multirun over Sweep and Table with
+    ``robot=auto`` (the Franka, then the Stretch) and one cache, so the second run reuses the model the first one
+    recorded and pretrained -> (root, {(task, robot): (run dir, results)})."""
     root = tmp_path_factory.mktemp("suite")
-    runs = {pair: _improve(root, *pair, MIXTURE) for pair in (("sweep", "franka"), ("table", "stretch"))}
+    main(["improve", "-m", "task=sweep,table", "method=dgac", f"cache={root / 'cache'}",
+          f"hydra.sweep.dir={root / 'multi'}", *FAST, MIXTURE])
+    runs = {}
+    for path in (root / "multi").rglob("results.json"):
+        res = json.loads(path.read_text())
+        runs[(res["task"], res["robot"])] = (path.parent, res)
     return root, runs
 
 
@@ -45,15 +44,20 @@ def _adaptation_metas(cache, robot):
 
 
 def test_sweep_and_a_stretch_task_run_to_results_with_one_pretrained_model(suite_runs):
+    import tools.make_table as make_table
     from dgacrl.train.bundle import load_bundle
 
     root, runs = suite_runs
+    assert set(runs) == {("sweep", "franka"), ("table", "stretch")}  # robot=auto: each task's robot
     for (task, robot), (out, res) in runs.items():
         assert res["task"] == task and res["robot"] == robot and set(res["stages"]) == {"bc", "iter1"}
         assert 0 <= res["final"]["success_rate"] <= 1 and res["eval_episodes"] == 1
         d = res["dgac"]  # thresholds disabled: every failed state is repaired
         assert d["failed_states"] > 0 and d["repaired"] == d["failed_states"]
         assert (out / "final_policy.pt").is_file() and (out / "report.md").is_file()
+    table = make_table.main([str(root / "multi")])  # the suite table: a column per task and their average
+    assert table.splitlines()[0] == "| method | sweep/franka | table/stretch | average |"
+    assert table.splitlines()[2].startswith("| dgac (human_mixture=[sweep,table]) |")
     bundles = list((root / "cache").glob("pretrain_*/models.pt"))
     assert len(bundles) == 1  # one human-pretrained model serves both robots
     vocab = load_bundle(bundles[0])[1]["vocab"]

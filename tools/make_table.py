@@ -39,10 +39,14 @@ def find_runs(paths: list[str]) -> list[Path]:
 
 
 def read_results(run: Path) -> dict:
-    """``run/results.json``, with ``policy_init`` from ``stages.json`` for runs from before results had it."""
+    """``run/results.json``, with ``policy_init`` and ``human_mixture`` from ``stages.json`` for runs from before
+    results had them."""
     res = json.loads((run / "results.json").read_text())
-    if "policy_init" not in res and (run / "stages.json").is_file():
-        res["policy_init"] = json.loads((run / "stages.json").read_text())["config"].get("policy_init", "pretrained")
+    missing = [k for k in ("policy_init", "human_mixture") if k not in res]
+    if missing and (run / "stages.json").is_file():
+        config = json.loads((run / "stages.json").read_text())["config"]
+        res.update({k: config.get(k) for k in missing})
+    res["policy_init"] = res.get("policy_init") or "pretrained"
     return res
 
 
@@ -92,11 +96,13 @@ def collect(runs: list[Path], eval_seed: int | None = None, bc_stage: bool = Fal
 
 def row_label(res: dict) -> str:
     """The table row of a run: its method, plus any non-default variant (e.g. ``policy_init=previous``, a
-    simulation-only DGAC scorer ``scorer=simulator``)."""
+    simulation-only DGAC scorer ``scorer=simulator``, a human corpus set by ``human_mixture=[...]``)."""
     variants = []
     init = res.get("policy_init", "pretrained")
     if init != "pretrained":
         variants.append(f"policy_init={init}")
+    if res.get("human_mixture"):
+        variants.append(f"human_mixture=[{','.join(res['human_mixture'])}]")
     scorer = (res.get("dgac") or {}).get("scorer", "learned")
     if scorer != "learned":
         variants.append(f"scorer={scorer}")
@@ -148,15 +154,24 @@ def plot_curves(curves: dict, path: str) -> str:
     return path
 
 
+def _row_order(labels: set[str]) -> list[str]:
+    """BC stage first, then the methods in ``METHODS`` order, then their variants, each group sorted."""
+    def key(label: str):
+        base = label.split(" (")[0]
+        return (label != BC_STAGE_ROW, list(METHODS).index(base) if base in METHODS else len(METHODS), label)
+    return sorted(labels, key=key)
+
+
 def render(cells: dict) -> str:
+    """The markdown table: one row per method (variant), one column per task/robot, and with several tasks an
+    ``average`` column (the mean of the per-task rates, like the paper's Table 1; ``—`` with the count of
+    tasks where a row misses some, rather than an average over fewer)."""
     tasks = sorted({t for _, t in cells})
-    labels = {m for m, _ in cells}
-    methods = ([BC_STAGE_ROW] if BC_STAGE_ROW in labels else []) + [m for m in METHODS if m in labels] + sorted(
-        m for m in labels if m not in METHODS and m != BC_STAGE_ROW)
-    head = "| method | " + " | ".join(tasks) + " |"
-    lines = [head, "|" + "---|" * (len(tasks) + 1)]
-    for m in methods:
-        row = [f"{m}"]
+    average = len(tasks) > 1
+    head = "| method | " + " | ".join(tasks) + (" | average |" if average else " |")
+    lines = [head, "|" + "---|" * (len(tasks) + 1 + average)]
+    for m in _row_order({m for m, _ in cells}):
+        row, rates = [f"{m}"], []
         for t in tasks:
             c = cells.get((m, t))
             if c is None:
@@ -164,8 +179,12 @@ def render(cells: dict) -> str:
                 continue
             lo, hi = wilson_interval(c["successes"], c["episodes"])
             seeds = ", ".join(f"{100 * v:.0f}" for _, v in sorted(c["per_seed"].items()))
-            row.append(f"{100 * c['successes'] / c['episodes']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] "
+            rates.append(c["successes"] / c["episodes"])
+            row.append(f"{100 * rates[-1]:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] "
                        f"({c['successes']}/{c['episodes']}; seeds: {seeds})")
+        if average:
+            row.append(f"{100 * sum(rates) / len(rates):.1f}" if len(rates) == len(tasks)
+                       else f"— ({len(rates)} of {len(tasks)} tasks)")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 

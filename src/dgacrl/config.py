@@ -462,7 +462,10 @@ class ImproveConfig:
     """The self-improvement pipeline (one task, robot, method, seed)."""
 
     task: str = "box"
-    robot: str = "franka"
+    #: ``"auto"``: the task's robot (the first embodiment of ``envs.registry.TASKS[task]`` that is not the hand:
+    #: the Franka for Box and Sweep, the Stretch for the other suite tasks), so one multirun over tasks needs no
+    #: (task, robot) pairing; resolved when the config is built
+    robot: str = "auto"
     method: str = "dgac"
     seed: int = 0
     out: str = "???"
@@ -504,6 +507,13 @@ class ImproveConfig:
     #: suite tasks). None: ``RecordHumanConfig``'s Box-family mixture where it holds the task (task=box),
     #: else ``[all]``, so one pretrained model (cached by its mixture) serves every task and robot.
     human_mixture: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.robot == "auto":
+            try:
+                self.robot = next(e for e in _task_embodiments(self.task) if e != "hand")
+            except ValueError:
+                pass  # an unknown task: validate() names the known ones
 
     def human_mixture_weights(self) -> dict[str, float]:
         """The resolved ``human_mixture`` as {task: weight} (``RecordHumanConfig.mixture_weights``)."""

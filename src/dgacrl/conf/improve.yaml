@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 task: box
-robot: franka
+robot: auto           # the task's robot: franka for box / sweep, stretch for the other suite tasks (docs/tasks.md)
 method: dgac          # bc | bc_matched | filtered_bc | awr | recap | dgac | v1..v5 (improve/methods.py)
 seed: 0
 out: ${hydra:runtime.output_dir}

@@ -642,6 +642,7 @@ def build_results(cfg: ImproveConfig, stages: Stages, final: dict) -> dict:
                 st[name]["rollouts"] = d["rollouts"]
     results = {"task": cfg.task, "robot": cfg.robot, "method": cfg.method, "seed": cfg.seed,
                "profile": cfg.profile.name, "policy_init": cfg.policy_init, "execute": cfg.execute,
+               "human_mixture": None if cfg.human_mixture is None else [str(m) for m in cfg.human_mixture],
                "eval_episodes": final["episodes"],
                "policy_updates": policy_updates(cfg), "stages": st,
                "final": {"success_rate": final["success_rate"], "ci95": final["ci95"],
