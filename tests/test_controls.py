@@ -6,6 +6,9 @@ import pytest
 import torch
 
 from dgacrl.config import ProfileSchema
+from dgacrl.data.windows import EpisodeWindows
+from dgacrl.improve.loop import open_store, read_run
+from dgacrl.train.bundle import load_bundle
 from dgacrl.improve.methods import METHODS, get_method, loop_policy_updates
 from tests.test_improve import _improve, pretrained  # noqa: F401  (the module's tiny pretrained bundle)
 
@@ -17,6 +20,8 @@ def test_compute_matched_budget_derives_from_the_profile():
         assert all(get_method(m).bc_steps(p) == bc_steps for m in METHODS if m != "bc_matched")
     assert not get_method("bc_matched").loop and get_method("filtered_bc").loop
     assert get_method("filtered_bc").repair is None and get_method("filtered_bc").extraction == "bc"
+    assert not get_method("filtered_bc").uses_values  # no f / V work in its iterations
+    assert all(get_method(m).uses_values for m in ("dgac", "recap", "awr", "v1", "v5"))
 
 
 def _steps(ckpt_dir):
@@ -41,8 +46,16 @@ def test_filtered_bc_retrains_on_the_successes_only(pretrained, tmp_path):  # no
     assert it["guidance"] == 1.0  # plain BC: deployed without CFG
     saved = torch.load(out / "iter1" / "labels.pt", weights_only=False)
     assert saved["dgac"] is None and len(saved["relabels"]["index"]) == 0  # no repair
-    split = saved["labels"]["split"]
-    assert it["windows"] == int((split == 0).sum())  # D_succ's windows only (split 0)
+    # no advantage: f and V are neither fine-tuned nor cross-fitted, no window is labeled
+    assert saved["labels"] == {} and not (out / "iter1" / "fv.pt").exists()
+    assert not (out / "iter1" / "crossfit.pt").exists()
+    info = load_bundle(out / "iter1" / "models.pt")[1]
+    store = open_store(read_run(out)[0], info)
+    try:
+        succ = EpisodeWindows(store.episodes("success", require=True), info["window"], info["vocab"])
+    finally:
+        store.close()
+    assert it["windows"] == len(succ)  # D_succ's windows only
     assert _steps(out / "iter1" / "policy") == 4
 
 

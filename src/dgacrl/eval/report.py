@@ -115,6 +115,8 @@ def advantage_table(run: Path, iteration: int) -> dict[str, np.ndarray] | None:
     if not path.is_file():
         return None
     labels = torch.load(path, weights_only=True)["labels"]
+    if "advantage" not in labels:  # a method without advantages (success-filtered BC)
+        return None
     adv, split = labels["advantage"].numpy(), labels["split"].numpy()
     return {name: adv[split == s] for s, name in SPLIT_NAMES.items()}
 

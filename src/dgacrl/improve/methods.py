@@ -30,6 +30,12 @@ class Method:
     data: str = "all"  # extraction data: "all" = D_succ ∪ D_fail (D_repair where repaired) | "success" = D_succ
     matched_bc: bool = False  # the BC stage gets the policy updates of a loop run (``loop_policy_updates``)
 
+    @property
+    def uses_values(self) -> bool:
+        """Whether the iterations need f and V (fine-tuned, cross-fitted, labeling the windows): DGAC's repair and
+        the advantage-based extractions do; success-filtered BC does not, and skips them."""
+        return self.repair is not None or self.extraction != "bc"
+
     def bc_steps(self, profile) -> int:
         """Policy updates of the BC stage: ``profile.bc_steps``, or a whole loop's with ``matched_bc``."""
         return loop_policy_updates(profile) if self.matched_bc else profile.bc_steps
