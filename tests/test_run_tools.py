@@ -1,0 +1,188 @@
+"""The analysis tools and the notebook on finished tiny runs of the pipeline (tests/test_improve.py's settings):
+tools/extraction_study.py, tools/value_ranking.py, tools/dgac_ground_truth.py, tools/ema_warmup_check.py,
+tools/make_table.py and notebooks/inspect_run.ipynb. A module of its own so that the test processes share the work."""
+
+import json
+
+import pytest
+
+from dgacrl.cli import main
+from tests.test_improve import _improve, pretrained  # noqa: F401  (the module's tiny pretrained bundle)
+
+
+def test_notebook_opens_a_run(pretrained, tmp_path):
+    """notebooks/inspect_run.ipynb executes on a finished tiny DGAC run."""
+    import os
+    from pathlib import Path
+
+    import nbformat
+    from nbclient import NotebookClient
+
+    out = tmp_path / "nb_run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "inspect_run.ipynb", as_version=4)
+    os.environ["DGACRL_RUN"] = str(out)
+    try:
+        before = sorted(p.name for p in out.iterdir())
+        NotebookClient(nb, timeout=300, kernel_name="python3").execute()
+        assert sorted(p.name for p in out.iterdir()) == before  # it writes nothing into the run
+    finally:
+        del os.environ["DGACRL_RUN"]
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "dgac on box/franka" in text and "D_repair:" in text
+    images = sum("image/png" in o.get("data", {}) for o in outputs)
+    assert images >= 3, f"{images} inline figures"  # success curve, loss curve, advantages (+ the repair)
+    gifs = sum("image/gif" in o.get("data", {}) for o in outputs)
+    assert gifs == len(json.loads((out / "videos" / "videos.json").read_text())["videos"]) >= 2  # BC and final
+
+
+
+def test_table_separates_variants_and_refuses_duplicate_seeds(tmp_path):
+    import tools.make_table as make_table
+
+    def run(name, method, seed, init, successes):
+        d = tmp_path / name
+        d.mkdir()
+        res = {"task": "box", "robot": "franka", "method": method, "seed": seed, "policy_init": init,
+               "eval_episodes": 10, "stages": {"bc": {"success_rate": 0.2}}, "final": {"successes": successes}}
+        (d / "results.json").write_text(json.dumps(res))
+        return str(d)
+
+    runs = [run("a", "dgac", 0, "pretrained", 1), run("b", "dgac", 0, "previous", 3), run("c", "bc", 0, "pretrained", 2)]
+    table = make_table.main(runs)
+    assert "| dgac | 10.0" in table and "| dgac (policy_init=previous) | 30.0" in table and "| bc | 20.0" in table
+    with pytest.raises(SystemExit, match="two runs of dgac on box/franka with seed 0"):
+        make_table.main([*runs, run("d", "dgac", 0, "pretrained", 5)])
+
+
+def test_dgac_ground_truth_tool(pretrained, tmp_path):
+    """tools/dgac_ground_truth.py restores failed states of a finished run and executes the original chunk
+    and DGAC's max / median / min / random candidates in the simulator."""
+    import tools.dgac_ground_truth as gt
+
+    out = tmp_path / "gt_run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    res = gt.main([str(out), "--iteration", "1", "--episodes", "2", "--others", "1", "--delta-v", "2.0",
+                   "--delta-s", "0.0", "--max-states", "2", "--seed", "3000000", "--out", str(tmp_path / "gt.json")])
+    saved = json.loads((tmp_path / "gt.json").read_text())
+    assert saved["all"]["states"] == len(saved["rows"]) == len(res["rows"]) <= 2
+    assert saved["failed_states"] >= saved["recoverable_states"]
+    for row in saved["rows"]:
+        assert set(row["variants"]) == set(gt.VARIANTS)
+        assert row["variants"]["original"]["pred_value"] is None
+        assert row["replay_exact"]  # restoring the snapshot and replaying the policy's chunk is exact
+        assert all(isinstance(v["success"], bool) for v in row["variants"].values())
+        assert all(-1.5 <= v["real_value"] <= 1.5 for v in row["variants"].values())
+    again = gt.main([str(out), "--summarize", str(tmp_path / "gt.json")])  # the figures again, from the rows
+    figures = {k: v for k, v in again.items() if k != "rows"}  # (json: NaN figures compare equal as text)
+    assert json.dumps(figures, sort_keys=True) == json.dumps({k: saved[k] for k in figures}, sort_keys=True)
+    assert set(figures) == {"all", "recoverable"}
+    with pytest.raises(FileNotFoundError, match="has no iteration 3"):
+        gt.main([str(out), "--iteration", "3"])
+
+
+
+def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
+    """tools/value_ranking.py end to end: a tiny DGAC run, its probe dump, value models re-trained and scored."""
+    import tools.value_ranking as value_ranking
+
+    out = tmp_path / "run"
+    _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0")
+    dump = tmp_path / "dump.pt"
+    main(["probe", f"run={out}", "iteration=1", "states=1", "candidates=3", "per_episode=1", "workers=1",
+          f"out={tmp_path / 'probe.json'}", f"dump={dump}", f"hydra.run.dir={tmp_path}/hp"])
+    capsys.readouterr()
+    assert value_ranking.main([str(out), "--iteration", "1", "--dump", str(dump), "--steps", "2", "--ensemble", "2",
+                               "--feature-baseline", "--wrist-variants",
+                               "--set", "relative_effector=false,point_frames=null"]) == 0
+    text = capsys.readouterr().out
+    for row in ("| dump (the probe's V) |", "| init (bc), no fine-tuning |", "| feature MLP", "the real wrist |",
+                "| 2 steps, td 10, {'relative_effector': False, 'point_frames': None}, mean of 2 seeds |"):
+        assert row in text, row
+
+
+def _filtered_episodes(data: str) -> int:
+    """The episode count of a study row's ``data`` ("N episodes, M windows")."""
+    return int(data.split(" episodes")[0])
+
+
+def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, capsys):
+    """tools/extraction_study.py end to end on a tiny policy_init=previous run: the start policy, the demo-only
+    control and a CFGRL label are re-extracted, DGAC redone with another gate, all evaluated on tuning seeds;
+    the run's own labels and store stay as they were."""
+    import tools.extraction_study as study
+    from dgacrl.seeds import TUNE_SEED_BASE
+
+    out = tmp_path / "run"
+    _improve(pretrained, out, "dgac", "policy_init=previous")
+    labels = (out / "iter1" / "labels.pt").read_bytes()
+    table = tmp_path / "study.json"
+    capsys.readouterr()
+    assert study.main([str(out), "--iteration", "1", "--variants", "start,bc_demos,bc_repair,bc_failed,outcome",
+                       "--episodes", "2", "--steps", "2", "--guidance", "1.0,1.5", "--demo-fraction", "0.5",
+                       "--set", "dgac.delta_s=0", "--set", "dgac.delta_v=2", "--trainer-set", "ema_decay=0.9",
+                       "--branch-losses", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert [(r["variant"], r["guidance"]) for r in res["rows"]] == [
+        ("start", 1.0), ("bc_demos", 1.0), ("bc_repair", 1.0), ("bc_failed", 1.0), ("outcome", 1.0), ("outcome", 1.5)]
+    rows = {r["variant"]: r for r in res["rows"]}
+    assert f"{res['repair']['repaired']} repaired windows" in rows["bc_repair"]["data"]
+    assert f"{res['repair']['failed_states']} failed windows" in rows["bc_failed"]["data"]
+    assert set(rows["outcome"]["branch_losses"]) >= {"demo/I=1", "demo/I=0", "demo/I=null"}
+    assert all(v >= 0 for v in rows["outcome"]["branch_losses"].values())
+    assert res["trainer_overrides"] == ["ema_decay=0.9"]
+    assert all(r["episodes"] == 2 and 0 <= r["successes"] <= 2 for r in res["rows"])
+    assert res["first_seed"] == TUNE_SEED_BASE and res["repair"]["failed_states"] >= res["repair"]["recoverable"]
+    assert res["dgac_overrides"] == ["dgac.delta_s=0", "dgac.delta_v=2"]
+    assert (out / "iter1" / "labels.pt").read_bytes() == labels
+    assert "| outcome | 1.5 |" in capsys.readouterr().out
+    # V2's repairs (the retrieved reference's own chunk) as supervision: every recoverable state is repaired
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--repair-method", "v2", "--episodes",
+                       "1", "--steps", "2", "--set", "dgac.delta_s=0", "--set", "dgac.delta_v=2",
+                       "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["repaired"] == res["repair"]["recoverable"] == res["repair"]["failed_states"]
+    assert res["repair_method"] == "v2"
+    # the expert oracle at every 3rd failed frame, and the distance of the run's repairs to the expert's chunks
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "expert",
+                       "--oracle-resume", "state", "--oracle-stride", "3", "--compare-oracle", "--episodes", "1",
+                       "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["oracle"] == "expert" and res["repair"]["resume"] == "state"
+    assert res["repair"]["corrected"] >= 1 and res["repair"]["recovered"] <= res["repair"]["corrected"]
+    assert f"{res['repair']['corrected']} repaired windows" in res["rows"][0]["data"]
+    d = res["oracle_distance"]
+    assert d["repaired_states"] == res["repair"]["corrected"] and d["repair_to_expert_cm"] < 1e-4  # its own chunks
+    assert d["own_to_expert_all_cm"] >= 0
+    with pytest.raises(ValueError, match="unknown variant"):
+        study.parse_variants("start,oracle")
+    # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
+    store_files = sorted(p.name for p in (out / "store").rglob("*"))
+    assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",
+                       "2", "--episodes", "1", "--steps", "2", "--guidance", "2.0", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["extra_rollouts"]["episodes"] == 2
+    assert [(r["variant"], r["guidance"]) for r in res["rows"]] == [("filtered", 1.0), ("contrast", 2.0)]
+    assert res["rows"][1]["data"].startswith(f"{_filtered_episodes(rows['bc_demos']['data'])} demos vs ")
+    from dgacrl.eval.probe import load_iteration
+
+    stored_succ = len(load_iteration(out, 1)[4])  # demos + the run's successful rollouts
+    assert _filtered_episodes(res["rows"][0]["data"]) == stored_succ + res["extra_rollouts"]["successes"]
+    assert sorted(p.name for p in (out / "store").rglob("*")) == store_files
+    with pytest.raises(SystemExit, match="stored repairs"):
+        study.main([str(out), "--iteration", "1", "--variants", "paper", "--extra-rollouts", "1", "--episodes", "1"])
+    # tools/ema_warmup_check.py: BC from the pretrained bundle on the run's demos, averaged, on tuning seeds
+    import tools.ema_warmup_check as ema
+
+    check = tmp_path / "ema.json"
+    assert ema.main([str(out), "--pretrained", str(pretrained), "--steps", "3", "--episodes", "1",
+                     "--json", str(check)]) == 0
+    res = json.loads(check.read_text())
+    assert res["ema_decay"] == 0.999 and res["ema_warmup"] and res["episodes"] == 1 and res["first_seed"] >= TUNE_SEED_BASE
+    assert ema.main([str(out), "--pretrained", str(pretrained), "--steps", "2", "--episodes", "1", "--demos", "1",
+                     "--policy-set", "indicator_in_time=true", "--json", str(check)]) == 0
+    res = json.loads(check.read_text())
+    assert res["demos"] == 1 and res["policy_overrides"] == {"indicator_in_time": True}
+    with pytest.raises(SystemExit, match="--demos must be"):
+        ema.main([str(out), "--pretrained", str(pretrained), "--demos", "0"])
