@@ -94,10 +94,11 @@ def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
           f"out={tmp_path / 'probe.json'}", f"dump={dump}", f"hydra.run.dir={tmp_path}/hp"])
     capsys.readouterr()
     assert value_ranking.main([str(out), "--iteration", "1", "--dump", str(dump), "--steps", "2", "--ensemble", "2",
-                               "--feature-baseline", "--wrist-variants",
+                               "--feature-baseline", "--wrist-variants", "--kinematic",
                                "--set", "relative_effector=false,point_frames=null"]) == 0
     text = capsys.readouterr().out
     for row in ("| dump (the probe's V) |", "| init (bc), no fine-tuning |", "| feature MLP", "the real wrist |",
+                "| iteration's V on the kinematic prediction", "| feature MLP on the kinematic prediction |",
                 "| 2 steps, td 10, {'relative_effector': False, 'point_frames': None}, mean of 2 seeds |"):
         assert row in text, row
 
@@ -186,3 +187,39 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert res["demos"] == 1 and res["policy_overrides"] == {"indicator_in_time": True}
     with pytest.raises(SystemExit, match="--demos must be"):
         ema.main([str(out), "--pretrained", str(pretrained), "--demos", "0"])
+
+
+def test_kinematic_prediction_moves_only_the_hands():
+    """value_ranking's prediction without f: the objects stay as at t, the hand (wrist state, effector token and
+    effector points) goes to the chunk's last full command a_{t+H-2}."""
+    import torch
+
+    import tools.value_ranking as value_ranking
+    from dgacrl import keys
+    from dgacrl.world_state import effector_points, effector_tokens, is_effector
+
+    def wrist(x):
+        w = torch.zeros(20)
+        w[:3] = torch.tensor([x, 0.0, 0.1])
+        w[3:9] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # identity rotation (6D)
+        w[9] = 0.5
+        return w
+
+    now = wrist(0.0)
+    tokens = torch.zeros(2, 3, 45)
+    tokens[:, :2, 0] = torch.tensor([0.3, 0.4])  # two objects
+    tokens[:, 2] = torch.as_tensor(effector_tokens(now.numpy()))[0]
+    n = len(effector_points(now.numpy()))
+    points = torch.zeros(2, 4 + n, 15, 3)
+    current = {keys.TOKENS: tokens, keys.POINTS: points, keys.WRIST: now.expand(2, 20).clone()}
+    chunks = torch.stack([torch.stack([wrist(0.01 * s) for s in range(10)]),
+                          torch.stack([wrist(-0.01 * s) for s in range(10)])])  # [K=2, H=10, 20]
+    k = value_ranking.kinematic_state(current, chunks)
+    assert torch.equal(k[keys.WRIST], chunks[:, 8])  # a_{t+H-2}
+    assert is_effector(k[keys.TOKENS][0]).tolist() == [False, False, True]
+    assert torch.equal(k[keys.TOKENS][:, :2], tokens[:, :2])  # the objects do not move
+    assert k[keys.TOKENS][0, 2, 0] == pytest.approx(0.08) and k[keys.TOKENS][1, 2, 0] == pytest.approx(-0.08)
+    assert torch.equal(k[keys.POINTS][:, :4], points[:, :4]) and torch.equal(k[keys.POINTS][:, -n:, :-1],
+                                                                            points[:, -n:, :-1])
+    assert torch.allclose(k[keys.POINTS][0, -n:, -1], torch.as_tensor(effector_points(chunks[0, 8].numpy())).float())
+    assert torch.equal(current[keys.TOKENS], tokens)  # the input is not changed

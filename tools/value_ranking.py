@@ -19,7 +19,10 @@ full-batch AdamW steps, success of the episode as a logistic target) on hand-rel
 frame (each hand's position minus every token position and point-group centroid, the closures), trained on the
 same episodes: what V's inputs allow with that inductive bias, the analogue of f's per-object baseline. It is
 also scored with f's predicted objects and the real wrist, and the reverse (which part of f's prediction
-costs the ranking).
+costs the ranking). ``--kinematic`` scores, instead of f's prediction, the *kinematic* one no dynamics model is
+needed for: the objects as they are at t (copy-last) and the hands where the chunk commands them (its last
+command ``a_{t+H-2}`` with its closures), by the iteration's V and by the feature MLP: is f worth more than that?
+(needs a dump with the current states, written since the probe keeps them).
 
     python tools/value_ranking.py RUN --iteration 1 --dump PD.pt --steps 100,1000,3000 [--td 10] \
         [--adaptation CACHE/adapt_*/episodes] [--set gamma=0.99] [--init bc|fv]
@@ -47,6 +50,7 @@ from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac.candidates import predicted_wrist
 from dgacrl.eval.probe import load_dump, load_iteration, pair_accuracy
 from dgacrl.models.dynamics import object_anchors
+from dgacrl.world_state import effector_hands, effector_point_count, effector_points, effector_tokens, is_effector
 from dgacrl.train.bundle import load_bundle
 from dgacrl.train.module import LossWeights
 
@@ -88,8 +92,10 @@ def hand_relative_features(tokens, points, wrist, g: int = 4):
     return torch.cat([rel.flatten(-3), wrist[..., [9, 19]]], dim=-1)
 
 
-def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.ndarray, seed: int) -> list:
-    """The ``--feature-baseline`` rows (module docstring)."""
+def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.ndarray, seed: int,
+                     value: nn.Module | None = None) -> list:
+    """The ``--feature-baseline`` rows (module docstring); with ``value`` and records ``with_kinematic``, also
+    the ``--kinematic`` rows of V and of this MLP."""
     td = train.__getitems__(torch.arange(len(train)))
     x = hand_relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST])
     y = train.ep_success[td[keys.EPISODE]].float()
@@ -110,9 +116,47 @@ def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.nda
                              for r in records])
 
     real, pred = scored("reached", "reached"), scored("predicted", "predicted")
-    return [("feature MLP (hand-relative, current frame)", figures(real, pred, success)),
+    rows = [("feature MLP (hand-relative, current frame)", figures(real, pred, success)),
             ("  same, f's objects + real wrist / real objects + f's wrist",
              {**figures(scored("predicted", "reached"), scored("reached", "predicted"), success)})]
+    if value is not None and "kinematic" in records[0]:
+        rows += kinematic_rows(value, records, success, scored)
+    return rows
+
+
+def kinematic_state(current: dict, chunks: torch.Tensor) -> dict:
+    """The prediction without f for ``K`` candidates: ``current`` (V's inputs at t, ``[K, ...]``) with the hands
+    moved to the chunks' last command ``a_{t+H-2}`` (``chunks [K, H, 20]``, poses and closures) in the wrist
+    state, the effector tokens and the effector points' current frame; the objects stay where they are."""
+    cmd = chunks[:, max(chunks.shape[1] - 2, 0)].float()
+    tokens, points = current[keys.TOKENS].clone(), current[keys.POINTS].clone()
+    hands = effector_hands(tokens[0])
+    if hands:
+        tokens[:, is_effector(tokens[0])] = torch.as_tensor(effector_tokens(cmd.numpy(), hands))
+        n = effector_point_count(tokens[0])
+        for i, c in enumerate(cmd.numpy()):
+            points[i, -n:, -1] = torch.as_tensor(effector_points(c, hands), dtype=points.dtype)
+    return {**current, keys.TOKENS: tokens, keys.POINTS: points, keys.WRIST: cmd}
+
+
+def with_kinematic(records: list[dict]) -> list[dict]:
+    """Each record with a ``"kinematic"`` state (``kinematic_state``) -> the rows of ``--kinematic``."""
+    if "current" not in records[0] or "chunks" not in records[0]:
+        raise SystemExit("--kinematic needs a dump with the current states and the chunks (re-run dgacrl probe ... "
+                         "dump=FILE with this version).")
+    return [{**r, "kinematic": kinematic_state(r["current"], r["chunks"])} for r in records]
+
+
+def kinematic_rows(value: nn.Module, records: list[dict], success: np.ndarray, mlp_scored=None) -> list:
+    """The ``--kinematic`` rows: the iteration's V (and the feature MLP, ``mlp_scored(objects, wrist)``) on the
+    kinematic prediction in the V(f) column."""
+    real = score(value, records, "reached")
+    rows = [("iteration's V on the kinematic prediction (objects at t, the commanded hands; no f)",
+             figures(real, score(value, records, "kinematic"), success))]
+    if mlp_scored is not None:
+        rows.append(("feature MLP on the kinematic prediction", figures(mlp_scored("reached", "reached"),
+                                                                        mlp_scored("kinematic", "kinematic"), success)))
+    return rows
 
 
 def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -> list:
@@ -172,6 +216,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ensemble", type=int, default=1,
                     help="train this many value models (seeds seed, seed+1, ...) per budget and average their scores")
     ap.add_argument("--feature-baseline", action="store_true", help="also the hand-relative feature MLP")
+    ap.add_argument("--kinematic", action="store_true",
+                    help="also V (and the MLP) on the prediction without f: objects at t, the commanded hands")
     ap.add_argument("--wrist-variants", action="store_true",
                     help="also the iteration's V on f's predicted objects with other wrists (the command's pose "
                          "with f's closure, dgac.wrist_pose=command; the real wrist)")
@@ -203,8 +249,12 @@ def main(argv=None) -> int:
     overrides = parse_assignments([kv for group in args.set for kv in group.split(",")])
     if args.wrist_variants:
         rows += wrist_variants(models["value"], records, success)
+    if args.kinematic:
+        records = with_kinematic(records)
+        if not args.feature_baseline:
+            rows += kinematic_rows(models["value"], records, success)
     if args.feature_baseline:
-        rows += feature_baseline(train, records, success, args.seed)
+        rows += feature_baseline(train, records, success, args.seed, models["value"] if args.kinematic else None)
     tcfg = _trainer_cfg(cfg)
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()

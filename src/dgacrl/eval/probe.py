@@ -366,6 +366,7 @@ def probe_state(setup: ProbeSetup, transform: DGACTransform, ep: Episode, step: 
     states = None
     if keep_states:
         states = {"chunks": cand[0].float().clone(),
+                  "current": {key: real[key].clone() for key in VALUE_INPUTS if key in real.keys()},
                   "reached": {key: reached[key].clone() for key in VALUE_INPUTS if key in reached.keys()},
                   "predicted": {keys.TOKENS: z_hat[0].float(), keys.TOKEN_MASK: win[keys.TOKEN_MASK].expand(k, -1),
                                 keys.POINTS: p_hat[0].float(),
@@ -792,8 +793,8 @@ def write_result(result: ProbeResult, path: str | Path) -> Path:
 def write_dump(records: list[StateRecord], path: str | Path, settings: dict) -> Path:
     """The probe's per-state records with V's inputs (``keep_states``) as one ``torch.save`` file of plain
     types and tensors (loadable with ``weights_only=True``): ``{"settings", "records": [{"seed", "step",
-    "kinds", "success" [K], "v_of_f" [K], "v_of_real" [K], "chunks" [K, H, 20], "reached": {key: [K, ...]},
-    "predicted": {key: [K, ...]}}]}``. What ``tools/value_ranking.py`` scores other value models on."""
+    "kinds", "success" [K], "v_of_f" [K], "v_of_real" [K], "chunks" [K, H, 20], "current": {key: [K, ...]} (the
+    state at t, the same for every candidate), "reached": {key: [K, ...]}, "predicted": {key: [K, ...]}}]}``. What ``tools/value_ranking.py`` scores other value models on."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = [{"seed": r.seed, "step": r.step, "kinds": list(r.kinds), "success": torch.as_tensor(r.success),
