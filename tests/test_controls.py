@@ -7,6 +7,7 @@ import torch
 
 from dgacrl.config import ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
+from dgacrl.eval.probe import load_iteration
 from dgacrl.improve.loop import open_store, read_run
 from dgacrl.train.bundle import load_bundle
 from dgacrl.improve.methods import METHODS, get_method, loop_policy_updates
@@ -56,6 +57,11 @@ def test_filtered_bc_retrains_on_the_successes_only(pretrained, tmp_path):  # no
     finally:
         store.close()
     assert it["windows"] == len(succ)  # D_succ's windows only
+    # the analysis tools still open its iteration: f and V are those of the BC stage it started from
+    _, models, _, guidance, it_succ, _ = load_iteration(out, 1)
+    assert guidance == 1.0 and len(it_succ) == succ.num_episodes
+    bc_value = load_bundle(out / "bc" / "models.pt")[0]["value"].state_dict()
+    assert all(torch.equal(v, bc_value[name]) for name, v in models["value"].state_dict().items())
     assert _steps(out / "iter1" / "policy") == 4
 
 

@@ -584,8 +584,10 @@ def run_settings(run: str | Path):
 def load_iteration(run: Path, k: int, cfg=None):
     """``(cfg, models, info, guidance, D_succ episodes, D_fail episodes)`` of iteration ``k`` of ``run``: the
     models at the moment DGAC ran (``iterK/fv.pt``: the policy that collected the iteration's rollouts, f
-    and V fine-tuned) and the demos and rollouts of iterations <= k."""
+    and V fine-tuned; for a method that does not fine-tune them, ``Method.uses_values``, the bundle the iteration
+    started from) and the demos and rollouts of iterations <= k."""
     from dgacrl.improve.loop import open_store, read_run
+    from dgacrl.improve.methods import get_method
     from dgacrl.train.bundle import load_bundle
 
     if cfg is None:
@@ -593,6 +595,8 @@ def load_iteration(run: Path, k: int, cfg=None):
     else:
         done = read_run(run)[1]
     fv = Path(run) / f"iter{k}" / "fv.pt"
+    if not fv.is_file() and not get_method(cfg.method).uses_values and (Path(run) / f"iter{k}").is_dir():
+        fv = Path(run) / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"  # f and V as the iteration began
     if not fv.is_file():
         raise FileNotFoundError(f"{fv} is missing: run {run} has no iteration {k} (a loop method, finished "
                                 "past its fine-tuning step, is needed).")
