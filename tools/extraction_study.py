@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
     from dgacrl.improve.iteration import crossfit_values, extraction_labels, failed_frames, repair_failed_states
     from dgacrl.eval.probe import load_iteration
-    from dgacrl.improve.loop import read_run
+    from dgacrl.improve.loop import read_run, start_bundle
     from dgacrl.improve.methods import extraction_steps, get_method
     from dgacrl.improve.oracle import chunk_distance, expert_corrections
     from dgacrl.improve.policy_update import extraction_indicator, extraction_sampling, mixture_weights, train_policy
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     labels_path = run / f"iter{k}" / "labels.pt"
     if not labels_path.is_file():
         raise SystemExit(f"{labels_path} is missing: iteration {k} of {run} has not reached its labels.")
-    current = run / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"
+    current = start_bundle(run, k)
     init = current if cfg.policy_init == "previous" else None
     if init is None:
         raise SystemExit(f"{run} extracts from the human-pretrained policy (policy_init={cfg.policy_init}); this tool "

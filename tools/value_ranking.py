@@ -47,7 +47,7 @@ from dgacrl import keys
 from dgacrl.config import parse_assignments
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
-from dgacrl.dgac.candidates import predicted_wrist
+from dgacrl.dgac.candidates import predicted_wrist, reached_command
 from dgacrl.eval.probe import load_dump, load_iteration, pair_accuracy
 from dgacrl.models.dynamics import object_anchors
 from dgacrl.world_state import effector_hands, effector_point_count, effector_points, effector_tokens, is_effector
@@ -92,10 +92,10 @@ def hand_relative_features(tokens, points, wrist, g: int = 4):
     return torch.cat([rel.flatten(-3), wrist[..., [9, 19]]], dim=-1)
 
 
-def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.ndarray, seed: int,
-                     value: nn.Module | None = None) -> list:
-    """The ``--feature-baseline`` rows (module docstring); with ``value`` and records ``with_kinematic``, also
-    the ``--kinematic`` rows of V and of this MLP."""
+def fit_feature_mlp(train: EpisodeWindows, records: list[dict], seed: int):
+    """The ``--feature-baseline`` MLP (module docstring) fitted on ``train`` -> ``scored(objects, wrist)``: its
+    ``[S, K]`` scores of ``records`` with the objects of their state ``objects`` and the wrist of ``wrist``
+    ("reached" / "predicted" / "kinematic")."""
     td = train.__getitems__(torch.arange(len(train)))
     x = hand_relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST])
     y = train.ep_success[td[keys.EPISODE]].float()
@@ -115,20 +115,22 @@ def feature_baseline(train: EpisodeWindows, records: list[dict], success: np.nda
                                                          r[wrist][keys.WRIST]) - mu) / sd).squeeze(-1).numpy()
                              for r in records])
 
-    real, pred = scored("reached", "reached"), scored("predicted", "predicted")
-    rows = [("feature MLP (hand-relative, current frame)", figures(real, pred, success)),
+    return scored
+
+
+def feature_baseline_rows(scored, success: np.ndarray) -> list:
+    """The ``--feature-baseline`` rows of ``fit_feature_mlp``'s ``scored``."""
+    return [("feature MLP (hand-relative, current frame)",
+             figures(scored("reached", "reached"), scored("predicted", "predicted"), success)),
             ("  same, f's objects + real wrist / real objects + f's wrist",
-             {**figures(scored("predicted", "reached"), scored("reached", "predicted"), success)})]
-    if value is not None and "kinematic" in records[0]:
-        rows += kinematic_rows(value, records, success, scored)
-    return rows
+             figures(scored("predicted", "reached"), scored("reached", "predicted"), success))]
 
 
 def kinematic_state(current: dict, chunks: torch.Tensor) -> dict:
     """The prediction without f for ``K`` candidates: ``current`` (V's inputs at t, ``[K, ...]``) with the hands
     moved to the chunks' last command ``a_{t+H-2}`` (``chunks [K, H, 20]``, poses and closures) in the wrist
     state, the effector tokens and the effector points' current frame; the objects stay where they are."""
-    cmd = chunks[:, max(chunks.shape[1] - 2, 0)].float()
+    cmd = reached_command(chunks).float()
     tokens, points = current[keys.TOKENS].clone(), current[keys.POINTS].clone()
     hands = effector_hands(tokens[0])
     if hands:
@@ -230,11 +232,11 @@ def main(argv=None) -> int:
     rows = [("dump (the probe's V)", figures(np.stack([r["v_of_real"].numpy() for r in records]),
                                               np.stack([r["v_of_f"].numpy() for r in records]), success))]
 
-    from dgacrl.improve.loop import _trainer_cfg
+    from dgacrl.improve.loop import _trainer_cfg, start_bundle
 
     run = Path(args.run)
     cfg, models, info, _, succ, fail = load_iteration(run, args.iteration)
-    start = run / ("bc" if args.iteration == 1 else f"iter{args.iteration - 1}") / "models.pt"
+    start = start_bundle(run, args.iteration)
     init_models = load_bundle(start)[0] if args.init == "bc" else models
     episodes = succ + fail
     if args.adaptation:
@@ -251,10 +253,11 @@ def main(argv=None) -> int:
         rows += wrist_variants(models["value"], records, success)
     if args.kinematic:
         records = with_kinematic(records)
-        if not args.feature_baseline:
-            rows += kinematic_rows(models["value"], records, success)
-    if args.feature_baseline:
-        rows += feature_baseline(train, records, success, args.seed, models["value"] if args.kinematic else None)
+    mlp = fit_feature_mlp(train, records, args.seed) if args.feature_baseline else None
+    if mlp is not None:
+        rows += feature_baseline_rows(mlp, success)
+    if args.kinematic:
+        rows += kinematic_rows(models["value"], records, success, mlp)
     tcfg = _trainer_cfg(cfg)
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()

@@ -129,6 +129,12 @@ def check_wrist_pose(name: str) -> str:
     return name
 
 
+def reached_command(chunks: Tensor) -> Tensor:
+    """``a_{t+H-2}`` of chunks ``[..., H, 20]`` -> ``[..., 20]``: the last command the controller has had a full
+    control step to reach by t+H-1, the step of f's predicted endpoint (``a_0`` for a one-step chunk)."""
+    return chunks[..., max(chunks.shape[-2] - 2, 0), :]
+
+
 def predicted_wrist(td: TensorDictBase, z_hat: Tensor, chunks: Tensor, pose: str = "effector") -> Tensor:
     """``s^_{t+H-1} [B, N, 20]`` of the predicted states ``z_hat [B, N, Lz, D]``: their effector tokens (the last
     slots, found by category in the current state ``td``) decoded by ``world_state.wrist_from_effector``.
@@ -147,6 +153,6 @@ def predicted_wrist(td: TensorDictBase, z_hat: Tensor, chunks: Tensor, pose: str
     wrist = wrist_from_effector(z_hat, hands)
     if pose == "command":
         closure = wrist[..., [CLOSURE, HAND_DIM + CLOSURE]]
-        wrist = chunks[:, :, max(chunks.shape[2] - 2, 0)].to(wrist.dtype).clone()
+        wrist = reached_command(chunks).to(wrist.dtype).clone()
         wrist[..., [CLOSURE, HAND_DIM + CLOSURE]] = closure
     return wrist

@@ -586,7 +586,7 @@ def load_iteration(run: Path, k: int, cfg=None):
     models at the moment DGAC ran (``iterK/fv.pt``: the policy that collected the iteration's rollouts, f
     and V fine-tuned; for a method that does not fine-tune them, ``Method.uses_values``, the bundle the iteration
     started from) and the demos and rollouts of iterations <= k."""
-    from dgacrl.improve.loop import open_store, read_run
+    from dgacrl.improve.loop import open_store, read_run, start_bundle
     from dgacrl.improve.methods import get_method
     from dgacrl.train.bundle import load_bundle
 
@@ -596,7 +596,7 @@ def load_iteration(run: Path, k: int, cfg=None):
         done = read_run(run)[1]
     fv = Path(run) / f"iter{k}" / "fv.pt"
     if not fv.is_file() and not get_method(cfg.method).uses_values and (Path(run) / f"iter{k}").is_dir():
-        fv = Path(run) / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"  # f and V as the iteration began
+        fv = start_bundle(run, k)  # f and V as the iteration began
     if not fv.is_file():
         raise FileNotFoundError(f"{fv} is missing: run {run} has no iteration {k} (a loop method, finished "
                                 "past its fine-tuning step, is needed).")

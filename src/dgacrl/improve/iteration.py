@@ -268,16 +268,17 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
     all_eps = store.episodes("success", require=True) + store.episodes("fail")
     all_set = EpisodeWindows(all_eps, replace(window, indicator=1), vocab)
 
-    fv = out / "fv.pt"  # f and V of this iteration (not for success-filtered BC: ``Method.uses_values``)
-    if method.uses_values and not fv.is_file():
-        log(f"iter{k}: fine-tuning f, V on {all_set.num_episodes} episodes ({len(all_set)} windows), "
-            f"{cfg.profile.finetune_steps} steps (TD x10)")
-        finetune_dynamics_value(cfg, models, info, all_set, out / "finetune", cfg.profile.finetune_steps)
-        save_bundle(fv, models, info["config"], window, vocab, extra={"stage": f"iter{k}/fv"})
-    if method.uses_values:
+    crossfit = None
+    if method.uses_values:  # f and V of this iteration (success-filtered BC needs neither)
+        fv = out / "fv.pt"
+        if not fv.is_file():
+            log(f"iter{k}: fine-tuning f, V on {all_set.num_episodes} episodes ({len(all_set)} windows), "
+                f"{cfg.profile.finetune_steps} steps (TD x10)")
+            finetune_dynamics_value(cfg, models, info, all_set, out / "finetune", cfg.profile.finetune_steps)
+            save_bundle(fv, models, info["config"], window, vocab, extra={"stage": f"iter{k}/fv"})
         models, info = load_bundle(fv)
-    crossfit = (crossfit_values(cfg, current, models, all_set, out)
-                if cfg.value_folds > 1 and method.uses_values else None)
+        if cfg.value_folds > 1:
+            crossfit = crossfit_values(cfg, current, models, all_set, out)
 
     labels_path = out / "labels.pt"
     if not labels_path.is_file():

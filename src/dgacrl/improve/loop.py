@@ -265,6 +265,12 @@ def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
         state["done"]
 
 
+def start_bundle(run: str | os.PathLike, k: int) -> Path:
+    """The bundle iteration ``k`` of ``run`` started from (the stage before it: ``bc/models.pt`` for k = 1, else
+    ``iter{k-1}/models.pt``): the policy that collected its rollouts. For analysis tools."""
+    return Path(run) / ("bc" if k == 1 else f"iter{k - 1}") / "models.pt"
+
+
 def open_store(cfg: ImproveConfig, info: dict):
     """The experience store of the run at ``cfg.out`` (``ExperienceStore.open`` with the run's fingerprint;
     refused while the run itself holds it)."""
