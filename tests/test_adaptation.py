@@ -11,7 +11,7 @@ from dgacrl.improve.adaptation import (
     check_vocabulary,
     collect_adaptation_episodes,
 )
-from dgacrl.improve.precontact import AdaptationController, GripperFilter
+from dgacrl.improve.precontact import AdaptationController, GripperExploration, GripperFilter
 from dgacrl.improve.affordances import scene_objects
 from dgacrl.improve.proposer import AffordanceProposer, NoProposalError
 
@@ -131,6 +131,42 @@ def test_gripper_filter_is_a_first_order_low_pass():
         GripperFilter(alpha=0.0)
 
 
+class _Actor:
+    """A stand-in policy: always commands closure ``c`` (``history.push`` as PolicyActor's)."""
+
+    def __init__(self, c):
+        self.c, self.history = c, type("H", (), {"push": lambda self, obs: None})()
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        a = np.zeros(20, np.float32)
+        a[9] = a[19] = self.c
+        return a
+
+
+def test_gripper_exploration_flips_the_policys_closure_for_a_few_steps(franka_env):
+    p = AffordanceProposer().propose(franka_env, franka_env.reset(seed=0)[0], np.random.default_rng(0))
+    closures, ctl = [], None
+    for prob in (0.0, 0.2):
+        ctl = AdaptationController(p.contact, _Actor(1.0), gripper_alpha=1.0, variation_seed=3,
+                                   explore=GripperExploration(prob, (2, 4)))
+        ctl.reset()
+        ctl.expert = type("Done", (), {"done": True, "counts": {}})()  # skip pre-contact: policy phase only
+        closures.append(np.array([ctl.act({keys.WRIST: np.zeros(20)})[9] for _ in range(200)]))
+    flipped = closures[1] == 0.0
+    assert 0 < ctl.flips == ctl.variation["gripper_flip"] and flipped.any() and not flipped.all()
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, flipped.astype(int), 0])))[::2]  # lengths of the flipped runs
+    assert runs.min() >= 2 and (closures[0] == 1.0).all()
+    ctl.reset()  # the same events again after a reset (drawn from the episode's variation seed)
+    ctl.expert = type("Done", (), {"done": True, "counts": {}})()
+    assert np.array_equal([ctl.act({keys.WRIST: np.zeros(20)})[9] for _ in range(200)], closures[1])
+    for bad in ({"prob": 1.5}, {"prob": 0.1, "steps": (0, 2)}, {"prob": 0.1, "steps": (4, 2)}):
+        with pytest.raises(ValueError, match="gripper exploration"):
+            GripperExploration(**bad)
+
+
 def test_collect_episodes_valid_deterministic_and_resumable(bundle, tmp_path):
     models, info = bundle
     eps = collect_adaptation_episodes(models, info, 2, seed=7, out_dir=tmp_path / "adapt")
@@ -141,7 +177,8 @@ def test_collect_episodes_valid_deterministic_and_resumable(bundle, tmp_path):
         assert meta["instruction"] in info["vocab"] and isinstance(meta["success"], bool)
         assert meta["proposal"]["task"] == meta["task"] and "contact" in meta["proposal"]
         assert 0 < meta["pre_contact_steps"] < meta["length"]
-        assert set(meta["variation"]) == {"retarget", "closure_early", "closure_late", "near_miss", "regrasp"}
+        assert set(meta["variation"]) == {"retarget", "closure_early", "closure_late", "near_miss", "regrasp",
+                                          "drop", "gripper_flip"}
     assert eps.stats["variation"]["retarget"] == sum(m["variation"]["retarget"] for _, m in eps)
     again = collect_adaptation_episodes(models, info, 1, seed=7)
     assert again[0][1]["instruction"] == eps[0][1]["instruction"]

@@ -102,3 +102,20 @@ def test_tool_assignments_are_read_as_yaml():
     for bad in ("ema_decay", "=3"):
         with pytest.raises(ValueError, match="is not KEY=VALUE"):
             parse_assignments([bad])
+
+
+def test_improve_human_variability_keys_the_pretraining_and_is_validated():
+    """``human_variability.*`` reaches the corpus the pipeline records, keys its pretraining cache where it
+    differs from the defaults (so existing caches stay valid), and a bad value names the setting."""
+    from dataclasses import replace
+
+    from dgacrl.config import HumanVariabilityConfig, ImproveConfig
+    from dgacrl.improve.loop import pretrain_cache_key
+
+    base = ImproveConfig(out="o")
+    drop = replace(base, human_variability=HumanVariabilityConfig(drop_prob=0.3))
+    assert pretrain_cache_key(replace(base, human_variability=HumanVariabilityConfig())) == pretrain_cache_key(base)
+    assert pretrain_cache_key(drop) != pretrain_cache_key(base)
+    assert drop._human_config().variability.drop_prob == 0.3
+    with pytest.raises(ValueError, match=r"human_variability\.drop_prob must be a probability"):
+        replace(base, human_variability=HumanVariabilityConfig(drop_prob=1.5)).validate()

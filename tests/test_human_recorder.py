@@ -208,7 +208,7 @@ def test_validator_rejects_truncated_and_missing_fields(corpus, tmp_path):
 from dgacrl.experts.variation import EVENTS, VariedExpert, check_variation  # noqa: E402
 from dgacrl.experts.waypoints import WaypointExpert  # noqa: E402
 
-OFF = dict(retarget_prob=0.0, closure_timing_prob=0.0, near_miss_prob=0.0, regrasp_prob=0.0)
+OFF = dict(retarget_prob=0.0, closure_timing_prob=0.0, near_miss_prob=0.0, regrasp_prob=0.0, drop_prob=0.0)
 
 
 def _pick_phases():
@@ -241,7 +241,8 @@ def _run_synthetic(var, seed, steps=150):
 
 
 def test_action_variation_events_happen_at_their_configured_rates():
-    var = HumanVariabilityConfig(retarget_prob=0.3, closure_timing_prob=0.4, near_miss_prob=0.25, regrasp_prob=0.2)
+    var = HumanVariabilityConfig(retarget_prob=0.3, closure_timing_prob=0.4, near_miss_prob=0.25, regrasp_prob=0.2,
+                                 drop_prob=0.3)
     n, counts, chunks = 600, dict.fromkeys(EVENTS, 0), 0
     for seed in range(n):
         _, expert, free = _run_synthetic(var, seed)
@@ -251,7 +252,8 @@ def test_action_variation_events_happen_at_their_configured_rates():
             counts[ev] += expert.counts[ev]
     assert abs(counts["near_miss"] / n - var.near_miss_prob) < 0.05  # one descent per episode
     assert abs(counts["regrasp"] / n - var.regrasp_prob) < 0.05  # one grasp per episode
-    timing = (counts["closure_early"] + counts["closure_late"]) / (2 * n)  # close and release
+    assert abs(counts["drop"] / n - var.drop_prob) < 0.05  # one lift after a grasp per episode
+    timing = (counts["closure_early"] + counts["closure_late"]) / (2 * n)  # close and release (not inserted ones)
     assert abs(timing - var.closure_timing_prob) < 0.05
     assert abs(counts["closure_early"] - counts["closure_late"]) < 0.2 * (counts["closure_early"] + 1)
     assert abs(counts["retarget"] / chunks - var.retarget_prob) < 0.04  # per free-space chunk
@@ -269,7 +271,8 @@ def test_each_action_variation_event_is_disabled_by_zero():
     np.testing.assert_array_equal(actions, np.array(reference))  # all off: the scripted expert exactly
     assert all(c == 0 for c in expert.counts.values())
     prob = {"retarget": "retarget_prob", "closure_early": "closure_timing_prob",
-            "closure_late": "closure_timing_prob", "near_miss": "near_miss_prob", "regrasp": "regrasp_prob"}
+            "closure_late": "closure_timing_prob", "near_miss": "near_miss_prob", "regrasp": "regrasp_prob",
+            "drop": "drop_prob"}
     for name in sorted(set(prob.values())):
         var = HumanVariabilityConfig(**{**OFF, name: 1.0})
         total = dict.fromkeys(EVENTS, 0)
@@ -316,3 +319,21 @@ def test_action_variation_config_errors(override, message):
         RecordHumanConfig(out="x", variability=HumanVariabilityConfig(**override)).validate()
     with pytest.raises(ValueError, match=message.replace("variability", "cfg")):
         check_variation(HumanVariabilityConfig(**override), "cfg")
+
+
+def test_drop_lets_the_object_fall_and_grasps_it_again(tmp_path):
+    """``drop``: the hand opens in the air after the lift, the cube falls back onto the table, and the hand
+    grasps and lifts it again; the episode records the event."""
+    cfg = hr.RecordHumanConfig(out=str(tmp_path), episodes=1, seed=4, mixture=["lift"],
+                               variability=HumanVariabilityConfig(drop_prob=1.0, near_miss_prob=0.0, regrasp_prob=0.0,
+                                                                  tail_prob=0.0))
+    hr.record_corpus(cfg, progress=False)
+    td, meta = load_episode(tmp_path / "episode_000000")
+    assert meta["variation"]["drop"] == 1
+    z = td[keys.TOKENS][:, 0, 2].numpy()  # the cube's height
+    rest = z[0]
+    first_lift = int(np.argmax(z > rest + 0.05))
+    assert first_lift > 0, "the cube is never lifted"
+    fall = first_lift + int(np.argmax(z[first_lift:] < rest + 0.01))
+    assert fall > first_lift, "the cube does not fall back after the lift"
+    assert (z[fall:] > rest + 0.05).any(), "the cube is not lifted again after the drop"

@@ -36,6 +36,17 @@ def test_pair_accuracy_counts_pairs_with_different_outcomes():
     assert out.pairs == 6 and out.accuracy == pytest.approx((2 + 0 + 1.5) / 6)
     assert P.pair_accuracy(np.array([[np.nan, 0.1, 0.5]]), np.array([[1, 0, 1]], bool)) == (1, 1.0)
     assert math.isnan(P.pair_accuracy(score[3:], success[3:]).accuracy)
+    # per class of pair: the first state's candidates are executed, closure, dgac -> its pair (0, 1) is a
+    # closure pair, (0, 2) other; the classes split every pair once
+    kinds = [["executed", "closure", "dgac"], ["dgac", "dgac", "offset"], ["executed", "offset", "closure"],
+             ["executed", "offset", "offset"]]
+    classes = P.pair_classes(kinds)
+    assert set(classes) == set(P.PAIR_CLASSES)
+    got = {c: P.pair_accuracy(score, success, keep) for c, keep in classes.items()}
+    assert got["closure"] == (2, 1.0)  # state 0: (0, 1) right; state 2: (0, 2) right
+    assert got["dgac_vs_dgac"] == (1, 0.0)  # state 1: dgac 0 (success, 0.2) below dgac 1 (failure, 0.8)
+    assert got["other"] == (3, 0.5)  # state 0: (0, 2) right; state 1: (2, 1) wrong; state 2: (0, 1) a tie
+    assert sum(g.pairs for g in got.values()) == out.pairs
     assert P.spearman([1, 2, 3, 4], [10, 20, 30, 25]) == pytest.approx(0.8)
     assert math.isnan(P.spearman([1, 1, 1], [1, 2, 3]))
 

@@ -223,3 +223,30 @@ def test_kinematic_prediction_moves_only_the_hands():
                                                                             points[:, -n:, :-1])
     assert torch.allclose(k[keys.POINTS][0, -n:, -1], torch.as_tensor(effector_points(chunks[0, 8].numpy())).float())
     assert torch.equal(current[keys.TOKENS], tokens)  # the input is not changed
+
+
+def test_analysis_tools_read_the_runs_recorded_settings(tmp_path):
+    """``read_run`` (every analysis tool's view of a run) and the probe's ``run_settings`` take the profile and
+    the ``dgac`` / trainer / ... settings from ``stages.json``, also for a run made with ``out=`` outside a Hydra
+    run directory; a run from before settings were recorded gets the defaults."""
+    from dataclasses import replace
+
+    from dgacrl.config import ImproveConfig
+    from dgacrl.eval.probe import run_settings as probe_settings
+    from dgacrl.improve.loop import read_run, run_settings
+
+    cfg = ImproveConfig(task="box", method="dgac", seed=3, out=str(tmp_path), policy_init="previous", guidance=1.2)
+    cfg = replace(cfg, dgac=replace(cfg.dgac, delta_s=0.05, n_candidates=4),
+                  profile=replace(cfg.profile, demos=15, bc_steps=3000), trainer=replace(cfg.trainer, lr=3e-4))
+    config = {"task": "box", "robot": cfg.robot, "method": "dgac", "seed": 3, "profile": vars(cfg.profile),
+              "value_folds": 1, "settings": run_settings(cfg)}
+    (tmp_path / "stages.json").write_text(json.dumps({"config": config, "done": {}}))
+    got, done = read_run(tmp_path)
+    assert (got.seed, got.dgac.delta_s, got.dgac.n_candidates, got.profile.demos, got.profile.bc_steps) == (3, 0.05, 4, 15, 3000)
+    assert (got.trainer.lr, got.policy_init, got.guidance, got.value_folds, done) == (3e-4, "previous", 1.2, 1, {})
+    assert probe_settings(tmp_path)[0].dgac.delta_s == 0.05 and probe_settings(tmp_path)[2].endswith("stages.json")
+
+    del config["settings"]  # a run recorded before its settings were
+    (tmp_path / "stages.json").write_text(json.dumps({"config": config, "done": {}}))
+    old, _, source = probe_settings(tmp_path)
+    assert old.dgac.delta_s == ImproveConfig().dgac.delta_s and "defaults" in source and old.profile.demos == 15

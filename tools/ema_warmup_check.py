@@ -26,7 +26,7 @@ import yaml
 
 
 def main(argv=None) -> int:
-    from dgacrl.config import ProfileSchema, parse_assignments
+    from dgacrl.config import parse_assignments
     from dgacrl.data.windows import EpisodeWindows
     from dgacrl.improve.loop import open_store, read_run
     from dgacrl.improve.policy_update import train_policy
@@ -52,9 +52,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
     torch.set_num_threads(1)
     run = Path(args.run)
-    cfg = read_run(run)[0]
-    stored = json.loads((run / "stages.json").read_text())["config"]
-    cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init="previous", seed=args.seed,
+    cfg = read_run(run)[0]  # the run's profile as it recorded it
+    cfg = replace(cfg, policy_init="previous", seed=args.seed,
                   trainer=replace(cfg.trainer, ema_decay=yaml.safe_load(args.ema_decay), ema_warmup=not args.no_warmup))
     cfg.validate()
     overrides = parse_assignments(args.policy_set)

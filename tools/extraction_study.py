@@ -92,7 +92,6 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
 
 
 def main(argv=None) -> int:
-    from dgacrl.config import ProfileSchema
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
     from dgacrl.improve.iteration import crossfit_values, extraction_labels, failed_frames, repair_failed_states
     from dgacrl.eval.probe import load_iteration
@@ -160,14 +159,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
 
     run, k = Path(args.run), args.iteration
-    cfg = read_run(run)[0]
-    stored = json.loads((run / "stages.json").read_text())["config"]
-    cfg = replace(cfg, profile=ProfileSchema(**stored["profile"]), policy_init=stored.get("policy_init", "pretrained"),
-                  value_folds=stored.get("value_folds", 1), seed=cfg.seed if args.seed is None else args.seed,
+    cfg = read_run(run)[0]  # the run's profile, policy_init, value_folds, trainer, ... as it recorded them
+    cfg = replace(cfg, seed=cfg.seed if args.seed is None else args.seed,
                   demo_fraction=args.demo_fraction, repair_fraction=args.repair_fraction,
-                  # the run's own trainer settings where it recorded them (runs before they were: the defaults)
-                  trainer=replace(cfg.trainer, **{**(stored.get("settings") or {}).get("trainer", {}),
-                                                  **parse_assignments(args.trainer_set)}),
+                  trainer=replace(cfg.trainer, **parse_assignments(args.trainer_set)),
                   cfgrl=replace(cfg.cfgrl, **parse_assignments(args.cfgrl_set)))
     cfg.validate()
     labels_path = run / f"iter{k}" / "labels.pt"

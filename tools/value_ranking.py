@@ -7,7 +7,8 @@ of a run's iteration in several ways and scores each on that dump without simula
 
 - ``pair V(real)``: within-state pairs whose outcomes differ, the share in which the higher V of the really
   reached state is the successful candidate (the probe's ``pair_accuracy.v_of_real``);
-- ``pair V(f)``: the same with V of f's prediction (``v_of_f``; f as in the dump);
+- ``pair V(f)``: the same with V of f's prediction (``v_of_f``; f as in the dump), also per class of pair
+  (``eval.probe.pair_classes``: a closure flip in the pair, two of DGAC's candidates, other);
 - ``AUC``: V(real) against success over all candidates of all states (across-state discrimination).
 
 The value models are fine-tuned from the V the iteration started from (``--init``) on the run's episodes of
@@ -35,6 +36,7 @@ import copy
 import sys
 import tempfile
 import time
+from typing import NamedTuple
 from dataclasses import replace
 from pathlib import Path
 
@@ -48,7 +50,7 @@ from dgacrl.config import parse_assignments
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac.candidates import predicted_wrist, reached_command
-from dgacrl.eval.probe import load_dump, load_iteration, pair_accuracy
+from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_accuracy, pair_classes
 from dgacrl.models.dynamics import object_anchors
 from dgacrl.world_state import effector_hands, effector_point_count, effector_points, effector_tokens, is_effector
 from dgacrl.train.bundle import load_bundle
@@ -77,10 +79,22 @@ def score(value: nn.Module, records: list[dict], which: str) -> np.ndarray:
     return np.stack(out)
 
 
-def figures(v_real: np.ndarray, v_f: np.ndarray, success: np.ndarray) -> dict:
+class Outcomes(NamedTuple):
+    """The dump's outcomes: ``success [S, K]`` after the policy continues, and the pair classes of its
+    candidates (``eval.probe.pair_classes``)."""
+
+    success: np.ndarray
+    classes: dict[str, np.ndarray]
+
+
+def figures(v_real: np.ndarray, v_f: np.ndarray, outcomes: Outcomes) -> dict:
+    """Pair accuracies of ``v_real``, ``v_f`` ``[S, K]`` (all pairs and, ``pair_v_f_CLASS``, per class of
+    ``PAIR_CLASSES``) and the AUC of ``v_real``."""
+    success = outcomes.success
     real, by_f = pair_accuracy(v_real, success), pair_accuracy(v_f, success)
     return {"pairs": real.pairs, "pair_v_real": real.accuracy, "pair_v_f": by_f.accuracy,
-            "auc_v_real": auc(v_real.ravel(), success.ravel())}
+            "auc_v_real": auc(v_real.ravel(), success.ravel()),
+            **{f"pair_v_f_{c}": pair_accuracy(v_f, success, keep).accuracy for c, keep in outcomes.classes.items()}}
 
 
 def hand_relative_features(tokens, points, wrist, g: int = 4):
@@ -118,12 +132,12 @@ def fit_feature_mlp(train: EpisodeWindows, records: list[dict], seed: int):
     return scored
 
 
-def feature_baseline_rows(scored, success: np.ndarray) -> list:
+def feature_baseline_rows(scored, outcomes: Outcomes) -> list:
     """The ``--feature-baseline`` rows of ``fit_feature_mlp``'s ``scored``."""
     return [("feature MLP (hand-relative, current frame)",
-             figures(scored("reached", "reached"), scored("predicted", "predicted"), success)),
+             figures(scored("reached", "reached"), scored("predicted", "predicted"), outcomes)),
             ("  same, f's objects + real wrist / real objects + f's wrist",
-             figures(scored("predicted", "reached"), scored("reached", "predicted"), success))]
+             figures(scored("predicted", "reached"), scored("reached", "predicted"), outcomes))]
 
 
 def kinematic_state(current: dict, chunks: torch.Tensor) -> dict:
@@ -149,19 +163,19 @@ def with_kinematic(records: list[dict]) -> list[dict]:
     return [{**r, "kinematic": kinematic_state(r["current"], r["chunks"])} for r in records]
 
 
-def kinematic_rows(value: nn.Module, records: list[dict], success: np.ndarray, mlp_scored=None) -> list:
+def kinematic_rows(value: nn.Module, records: list[dict], outcomes: Outcomes, mlp_scored=None) -> list:
     """The ``--kinematic`` rows: the iteration's V (and the feature MLP, ``mlp_scored(objects, wrist)``) on the
     kinematic prediction in the V(f) column."""
     real = score(value, records, "reached")
     rows = [("iteration's V on the kinematic prediction (objects at t, the commanded hands; no f)",
-             figures(real, score(value, records, "kinematic"), success))]
+             figures(real, score(value, records, "kinematic"), outcomes))]
     if mlp_scored is not None:
         rows.append(("feature MLP on the kinematic prediction", figures(mlp_scored("reached", "reached"),
-                                                                        mlp_scored("kinematic", "kinematic"), success)))
+                                                                        mlp_scored("kinematic", "kinematic"), outcomes)))
     return rows
 
 
-def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -> list:
+def wrist_variants(value: nn.Module, records: list[dict], outcomes: Outcomes) -> list:
     """The ``--wrist-variants`` rows: V of f's predicted states with the wrist's pose from the chunk
     (``predicted_wrist(pose="command")``, needs the dump's chunks) and with the really reached wrist."""
     if "chunks" not in records[0]:
@@ -176,9 +190,9 @@ def wrist_variants(value: nn.Module, records: list[dict], success: np.ndarray) -
 
     real = score(value, records, "reached")
     return [("iteration's V on f's objects, wrist pose from a_{t+H-2} + f's closure",
-             figures(real, score(value, with_wrist(command), "predicted"), success)),
+             figures(real, score(value, with_wrist(command), "predicted"), outcomes)),
             ("iteration's V on f's objects, the real wrist",
-             figures(real, score(value, with_wrist(lambda r: r["reached"][keys.WRIST]), "predicted"), success))]
+             figures(real, score(value, with_wrist(lambda r: r["reached"][keys.WRIST]), "predicted"), outcomes))]
 
 
 def train_value(init_models, models, train, overrides: dict, steps: int, td: float, tcfg, seed: int) -> nn.Module:
@@ -228,9 +242,10 @@ def main(argv=None) -> int:
 
     dump = load_dump(args.dump)
     records = dump["records"]
-    success = np.stack([r["success"].numpy() for r in records]).astype(bool)
+    outcomes = Outcomes(np.stack([r["success"].numpy() for r in records]).astype(bool),
+                        pair_classes([r["kinds"] for r in records]))
     rows = [("dump (the probe's V)", figures(np.stack([r["v_of_real"].numpy() for r in records]),
-                                              np.stack([r["v_of_f"].numpy() for r in records]), success))]
+                                              np.stack([r["v_of_f"].numpy() for r in records]), outcomes))]
 
     from dgacrl.improve.loop import _trainer_cfg, start_bundle
 
@@ -247,17 +262,17 @@ def main(argv=None) -> int:
     print(f"training data: {len(episodes)} episodes ({n_s} successful), {len(train)} windows; init {start if args.init == 'bc' else 'fv'}")
     rows.append((f"init ({args.init}), no fine-tuning", figures(score(init_models["value"], records, "reached"),
                                                                  score(init_models["value"], records, "predicted"),
-                                                                 success)))
+                                                                 outcomes)))
     overrides = parse_assignments([kv for group in args.set for kv in group.split(",")])
     if args.wrist_variants:
-        rows += wrist_variants(models["value"], records, success)
+        rows += wrist_variants(models["value"], records, outcomes)
     if args.kinematic:
         records = with_kinematic(records)
     mlp = fit_feature_mlp(train, records, args.seed) if args.feature_baseline else None
     if mlp is not None:
-        rows += feature_baseline_rows(mlp, success)
+        rows += feature_baseline_rows(mlp, outcomes)
     if args.kinematic:
-        rows += kinematic_rows(models["value"], records, success, mlp)
+        rows += kinematic_rows(models["value"], records, outcomes, mlp)
     tcfg = _trainer_cfg(cfg)
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()
@@ -266,16 +281,20 @@ def main(argv=None) -> int:
             value = train_value(init_models, models, train, overrides, steps, args.td, tcfg, seed)
             real.append(score(value, records, "reached"))
             pred.append(score(value, records, "predicted"))
-        fig = figures(np.mean(real, 0), np.mean(pred, 0), success)
+        fig = figures(np.mean(real, 0), np.mean(pred, 0), outcomes)
         rows.append((f"{steps} steps, td {args.td:g}" + (f", {overrides}" if overrides else "")
                      + (f", mean of {args.ensemble} seeds" if args.ensemble > 1 else ""), fig))
         print(f"  {rows[-1][0]}: pair V(real) {100 * fig['pair_v_real']:.1f}%, V(f) {100 * fig['pair_v_f']:.1f}%, "
               f"AUC {fig['auc_v_real']:.3f}; {time.perf_counter() - t0:.0f} s", flush=True)
 
     print(f"\n{len(records)} states, {rows[0][1]['pairs']} pairs (dump {args.dump})")
-    print(f"| value model | pair V(real) | pair V(f) | AUC V(real) |\n|---|---|---|---|")
+    counts = {c: int((keep & (outcomes.success[:, :, None] != outcomes.success[:, None, :])).sum()) // 2
+              for c, keep in outcomes.classes.items()}
+    print("| value model | pair V(real) | pair V(f) | " + " | ".join(f"V(f), {c} ({counts[c]})" for c in PAIR_CLASSES)
+          + " | AUC V(real) |\n|---|---|---|" + "---|" * len(PAIR_CLASSES) + "---|")
     for name, fig in rows:
-        print(f"| {name} | {100 * fig['pair_v_real']:.1f}% | {100 * fig['pair_v_f']:.1f}% | {fig['auc_v_real']:.3f} |")
+        print(f"| {name} | {100 * fig['pair_v_real']:.1f}% | {100 * fig['pair_v_f']:.1f}% | "
+              + " | ".join(f"{100 * fig[f'pair_v_f_{c}']:.1f}%" for c in PAIR_CLASSES) + f" | {fig['auc_v_real']:.3f} |")
     return 0
 
 

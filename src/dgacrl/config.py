@@ -221,6 +221,7 @@ class HumanVariabilityConfig:
     near_miss_prob: float = 0.15  # per descent: first to a point off target (close, miss, re-open), retry
     near_miss_offset: list[float] = field(default_factory=lambda: [0.02, 0.04])  # m, how far off in xy
     regrasp_prob: float = 0.1  # per grasp: release and grasp again
+    drop_prob: float = 0.0  # per lift after a grasp: let go in the air, grasp the fallen object again
 
     def validate(self) -> "HumanVariabilityConfig":
         if self.noise_max < 0:
@@ -507,6 +508,10 @@ class ImproveConfig:
     #: suite tasks). None: ``RecordHumanConfig``'s Box-family mixture where it holds the task (task=box),
     #: else ``[all]``, so one pretrained model (cached by its mixture) serves every task and robot.
     human_mixture: list[str] | None = None
+    #: the simulated human's variability in that corpus (``record-human``'s ``variability.*``: noise, speed and
+    #: the action variation events of experts/variation.py); part of the pretraining cache key where it
+    #: differs from the defaults
+    human_variability: HumanVariabilityConfig = field(default_factory=HumanVariabilityConfig)
 
     def __post_init__(self) -> None:
         if self.robot == "auto":
@@ -525,7 +530,7 @@ class ImproveConfig:
             mixture = list(self.human_mixture)
         else:
             mixture = default if self.task in parse_mixture(default) else ["all"]
-        return RecordHumanConfig(out=self.cache, mixture=[str(m) for m in mixture])
+        return RecordHumanConfig(out=self.cache, mixture=[str(m) for m in mixture], variability=self.human_variability)
 
     def validate(self) -> "ImproveConfig":
         from dgacrl.envs.registry import TASKS
@@ -536,6 +541,10 @@ class ImproveConfig:
             raise ValueError(f"task={self.task!r} does not run on robot={self.robot!r}; choose robot from "
                              f"{list(robots)} (docs/tasks.md lists each task's robot).")
         get_method(self.method)
+        try:
+            self.human_variability.validate()
+        except ValueError as err:  # its messages name record-human's ``variability.*``
+            raise ValueError(f"human_{err}") from None
         if self.pretrained is None:  # the corpus must show the task, or BC and eval have no instruction
             human = self._human_config()
             try:

@@ -246,16 +246,33 @@ class PairCount(NamedTuple):
     accuracy: float  # share where the successful one has the higher score (ties count 1/2); NaN if no pair
 
 
-def pair_accuracy(score: np.ndarray, success: np.ndarray) -> PairCount:
+def pair_accuracy(score: np.ndarray, success: np.ndarray, keep: np.ndarray | None = None) -> PairCount:
     """``score [S, K]``, ``success [S, K]`` (bool; NaN scores are skipped) -> the within-state pairs with
-    different outcomes and the share in which the successful candidate has the higher score."""
-    pairs, right = 0, 0.0
-    for s_row, y_row in zip(np.asarray(score, float), np.asarray(success, bool), strict=True):
-        ok = ~np.isnan(s_row)
-        win, lose = s_row[ok & y_row], s_row[ok & ~y_row]
-        pairs += len(win) * len(lose)
-        right += float((win[:, None] > lose[None]).sum() + 0.5 * (win[:, None] == lose[None]).sum())
+    different outcomes and the share in which the successful candidate has the higher score. ``keep
+    [S, K, K]`` (bool, symmetric): count only the pairs (i, j) it marks (``pair_classes``)."""
+    score, success = np.asarray(score, float), np.asarray(success, bool)
+    ok = ~np.isnan(score)
+    win = ok[:, :, None] & ok[:, None, :] & success[:, :, None] & ~success[:, None, :]  # [S, K, K]: i won, j lost
+    if keep is not None:
+        win &= np.asarray(keep, bool)
+    pairs = int(win.sum())
+    diff = score[:, :, None] - score[:, None, :]
+    right = float((win & (diff > 0)).sum() + 0.5 * (win & (diff == 0)).sum())
     return PairCount(pairs, right / pairs if pairs else float("nan"))
+
+
+#: the classes of within-state pairs ``pair_classes`` tells apart
+PAIR_CLASSES = ("closure", "dgac_vs_dgac", "other")
+
+
+def pair_classes(kinds: list[list[str]]) -> dict[str, np.ndarray]:
+    """``kinds [S][K]`` (candidate kinds) -> ``{class: keep [S, K, K]}`` for ``pair_accuracy``: ``closure``
+    (a closure flip is one of the two: does the prediction know what the gripper does?), ``dgac_vs_dgac`` (two
+    of DGAC's composed candidates: the choice DGAC itself makes) and ``other``."""
+    k = np.asarray(kinds)
+    closure = (k == "closure")[:, :, None] | (k == "closure")[:, None, :]
+    dgac = (k == "dgac")[:, :, None] & (k == "dgac")[:, None, :]
+    return {"closure": closure, "dgac_vs_dgac": dgac & ~closure, "other": ~closure & ~dgac}
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
@@ -439,6 +456,8 @@ class ProbeResult:
     recoverable_states: int
     replay_exact: int
     v_real_correlation_within_state: float  # mean Pearson of V(f) and V(real) over a state's candidates
+    #: ``pairs``, ``v_of_f``, ``v_of_real`` per class of pair (``pair_classes``: closure flips, DGAC vs DGAC, other)
+    pair_accuracy_by_class: dict[str, dict] = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     seconds: float = float("nan")
 
@@ -451,7 +470,9 @@ class ProbeResult:
         lines = [f"{self.states} states x {self.candidates_per_state} candidates ({self.states_with_dgac} with "
                  f"DGAC candidates, {self.recoverable_states} recoverable), {self.pairs} pairs with different "
                  f"outcomes; replay exact {self.replay_exact}/{self.states}",
-                 f"pair accuracy: V(f(o,a)) {p.v_of_f:.1%}, V(real) {p.v_of_real:.1%}",
+                 f"pair accuracy: V(f(o,a)) {p.v_of_f:.1%}, V(real) {p.v_of_real:.1%}; "
+                 + ", ".join(f"{c} ({b['pairs']}) {b['v_of_f']:.1%} / {b['v_of_real']:.1%}"
+                             for c, b in self.pair_accuracy_by_class.items()),
                  f"f endpoint error: {100 * d.error_true:.2f} cm, other chunk of the state "
                  f"{100 * d.error_other_same_state:.2f} cm, copy-last {100 * d.copy_last:.2f} cm; moving "
                  f"({d.moving_candidates}): {100 * d.moving_error_true:.2f} / "
@@ -494,6 +515,11 @@ def summarize(records: list[StateRecord], settings: dict | None = None, seconds:
     success = np.array([r.success for r in records], bool).reshape(len(records), k)
     by_f = pair_accuracy(np.array([r.v_of_f for r in records]).reshape(len(records), k), success)
     by_real = pair_accuracy(np.array([r.v_of_real for r in records]).reshape(len(records), k), success)
+    by_class = {}
+    for name, keep in (pair_classes([r.kinds for r in records]) if records else {}).items():
+        f_c = pair_accuracy(np.array([r.v_of_f for r in records]), success, keep)
+        by_class[name] = {"pairs": f_c.pairs, "v_of_f": f_c.accuracy,
+                          "v_of_real": pair_accuracy(np.array([r.v_of_real for r in records]), success, keep).accuracy}
     kinds = np.array([kind for r in records for kind in r.kinds])
     flat = success.ravel()
     groups = [g for g in GROUPS[1:] if any(g in r.error_f for r in records)]
@@ -510,7 +536,7 @@ def summarize(records: list[StateRecord], settings: dict | None = None, seconds:
         states_with_dgac=sum("dgac" in r.kinds for r in records),
         recoverable_states=sum(r.recoverable for r in records),
         replay_exact=sum(r.replay_exact for r in records),
-        v_real_correlation_within_state=_nanmean(corr), settings=dict(settings or {}), seconds=seconds)
+        v_real_correlation_within_state=_nanmean(corr), pair_accuracy_by_class=by_class, settings=dict(settings or {}), seconds=seconds)
 
 
 # --- what to probe: models, reference bank, env and the continuing policy -----------------------------
@@ -560,15 +586,19 @@ def run_iterations(run: str | Path) -> list[int]:
 
 
 def run_settings(run: str | Path):
-    """The run's ``ImproveConfig``: ``improve.loop.read_run`` (task, robot, method, seed) with the ``dgac``,
-    ``execute`` and ``profile.repair_stride`` of its Hydra config (``.hydra/config.yaml`` in the run or its
-    ``hydra/`` directory) where one is found, else ``ImproveConfig``'s defaults. ``(cfg, done, source)``."""
+    """The run's ``ImproveConfig``: ``improve.loop.read_run``, i.e. the settings its ``stages.json`` recorded;
+    for a run made before they were recorded, the ``dgac``, ``execute`` and ``profile.repair_stride`` of its
+    Hydra config (``.hydra/config.yaml`` in the run or its ``hydra/`` directory) where one is found, else
+    ``ImproveConfig``'s defaults. ``(cfg, done, source)``."""
     from omegaconf import OmegaConf
 
     from dgacrl.config import DGACSchema
-    from dgacrl.improve.loop import read_run
+    from dgacrl.improve.loop import STAGES_FIX, read_run
+    from dgacrl.improve.run_files import read_json
 
     cfg, done = read_run(run)
+    if (read_json(Path(run) / "stages.json", STAGES_FIX)["config"].get("settings") or {}).get("dgac"):
+        return cfg, done, str(Path(run) / "stages.json")
     for path in (Path(run) / ".hydra" / "config.yaml", Path(run) / "hydra" / ".hydra" / "config.yaml"):
         if path.is_file():
             saved = OmegaConf.to_container(OmegaConf.load(path), resolve=False)

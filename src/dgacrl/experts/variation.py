@@ -18,7 +18,12 @@ from the episode's own generator (so an episode stays reproducible from its seed
   ``near_miss_height`` above it: 0 for the human, above every object for the robot's open-loop motion); if a ``close`` follows, the hand closes there and re-opens; then it goes back to the
   approach waypoint (the phase before the descent) and descends again;
 - ``regrasp``: each ``close`` phase with probability ``regrasp_prob`` is followed by a re-opening, a
-  descent to the grasp point again and a second close.
+  descent to the grasp point again and a second close;
+- ``drop``: each ``lift`` that follows a grasp (approach, descend, close) with probability ``drop_prob`` is
+  followed by an opening where the lift ended (the object falls), then the grasp again from its approach
+  (its waypoints read the object where it landed) and the lift again. Without it the only releases a corpus
+  holds are the task's own, at its goal, so a dynamics model can learn *where* objects are let go instead of
+  *what opening the hand does* (docs/results.md, "The dynamics model and the gripper").
 
 ``counts`` holds the events that actually happened in the episode (recorded in the episode metadata).
 The settings object is any object with (some of) the fields above (``HumanVariabilityConfig``,
@@ -34,14 +39,16 @@ import numpy as np
 from dgacrl import keys
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
-EVENTS = ("retarget", "closure_early", "closure_late", "near_miss", "regrasp")
+EVENTS = ("retarget", "closure_early", "closure_late", "near_miss", "regrasp", "drop")
 #: phases that move the hand through free space (re-targeting them does not touch an object)
 FREE_SPACE = frozenset({"approach", "lift", "transport", "retreat", "rise", "over", "reapproach", "up", "raise",
                         "carry", "carry_back", "back_off", "withdraw", "leave"})
 #: the phases this module inserts
 INSERTED = frozenset({"miss_descend", "miss_close", "reopen", "reapproach", "regrasp_open", "regrasp_descend",
-                      "regrasp_close"})
-PROBABILITIES = ("retarget_prob", "closure_timing_prob", "near_miss_prob", "regrasp_prob")
+                      "regrasp_close", "drop_open", "drop_approach", "drop_descend", "drop_close", "drop_lift"})
+PROBABILITIES = ("retarget_prob", "closure_timing_prob", "near_miss_prob", "regrasp_prob", "drop_prob")
+#: the grasp a ``drop`` repeats: these phases, in this order, right before the ``lift``
+GRASP = ("approach", "descend", "close")
 
 
 def check_variation(cfg, prefix: str) -> None:
@@ -99,6 +106,12 @@ def plan_phases(phases: list[Phase], cfg, rng: np.random.Generator, near_miss_he
                                hold=3, timeout=5))
             out.append(replace(phases[j - 1], name="regrasp_descend"))
             out.append(replace(p, name="regrasp_close"))
+        grasp = [q.name for q in phases[max(j - 3, 0) : j]]
+        if p.name == "lift" and grasp == list(GRASP) and rng.random() < getattr(cfg, "drop_prob", 0.0):
+            out.append(replace(p, name="drop_open", waypoint=_shifted(p.waypoint, np.zeros(3), closure=0.0),
+                               hold=3, timeout=5, tol=1.0))
+            out += [replace(q, name=f"drop_{q.name}") for q in phases[j - 3 : j]]
+            out.append(replace(p, name="drop_lift"))
     return out
 
 
@@ -162,6 +175,8 @@ class VariedExpert:
                 self.counts["near_miss"] += 1
             elif name == "regrasp_open":
                 self.counts["regrasp"] += 1
+            elif name == "drop_open":
+                self.counts["drop"] += 1
             if i in self._late:
                 self.counts["closure_late"] += 1
         if i in self._late and self._in_phase < self._late[i] and self._closure is not None:
@@ -174,9 +189,9 @@ class VariedExpert:
         return action
 
 
-def total_counts(rows) -> dict[str, int]:
-    """Event counts summed over ``rows`` (dicts of ``EVENTS`` counts; missing events count 0)."""
-    return {ev: int(sum(int(r.get(ev, 0)) for r in rows)) for ev in EVENTS}
+def total_counts(rows, events: tuple[str, ...] = EVENTS) -> dict[str, int]:
+    """Counts of ``events`` summed over ``rows`` (dicts of event counts; missing events count 0)."""
+    return {ev: int(sum(int(r.get(ev, 0)) for r in rows)) for ev in events}
 
 
 __all__ = ["EVENTS", "FREE_SPACE", "VariedExpert", "check_variation", "plan_phases", "total_counts"]

@@ -44,7 +44,7 @@ from dgacrl.data.episode import (
 )
 from dgacrl.experts.human_recorder import next_index, rollout
 from dgacrl.experts.variation import total_counts
-from dgacrl.improve.precontact import AdaptationController, PreContactConfig
+from dgacrl.improve.precontact import ADAPTATION_EVENTS, AdaptationController, GripperExploration, PreContactConfig
 from dgacrl.improve.affordances import InstructionProposer, InteractionCriterion
 from dgacrl.improve.proposer import AffordanceProposer, NoProposalError
 
@@ -59,6 +59,8 @@ class AdaptationConfig:
 
     pre_contact: PreContactConfig = field(default_factory=PreContactConfig)
     gripper_alpha: float = 0.5  # GripperFilter: c_t = c_{t-1} + alpha (u_t - c_{t-1})
+    #: the policy phase's closure flips (precontact.GripperExploration; docs/deviations.md)
+    gripper_exploration: GripperExploration = field(default_factory=GripperExploration)
     execute: int | None = None  # actions played per sampled chunk (None: H // 2, PolicyActor's default)
     guidance: float = 1.0  # CFG scale of the policy (1: plain conditional sampling)
     flow_steps: int | None = None  # policy ODE steps (None: the model's config)
@@ -220,7 +222,7 @@ def collect_episode(models, info: dict, envs: _Envs, proposer: InstructionPropos
     actor = PolicyActor(models["policy"], window, vocab.id(proposal.instruction), execute=cfg.execute,
                         guidance=cfg.guidance, steps=cfg.flow_steps, seed=int(rng.integers(2**31 - 1)))
     controller = AdaptationController(proposal.contact, actor, cfg.pre_contact, cfg.gripper_alpha,
-                                      variation_seed=int(rng.integers(2**31 - 1)))
+                                      variation_seed=int(rng.integers(2**31 - 1)), explore=cfg.gripper_exploration)
     controller.reset()
     ep = rollout(env, controller, scene_seed)
     if ep is None:
@@ -319,7 +321,7 @@ def collect_adaptation_episodes(models, info: dict, n_episodes: int, embodiment:
     stats["seconds"] = time.perf_counter() - start
     stats["episodes_per_s"] = stats["episodes"] / max(stats["seconds"], 1e-9)
     stats["success_rate"] = stats["successes"] / max(stats["episodes"], 1)
-    stats["variation"] = total_counts([m.get("variation", {}) for _, m in out])
+    stats["variation"] = total_counts([m.get("variation", {}) for _, m in out], ADAPTATION_EVENTS)
     stats["config"] = {**asdict(cfg), "embodiment": embodiment, "seed": seed, "scenes": scenes}
     out.stats = stats
     if out_dir is not None:

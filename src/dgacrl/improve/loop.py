@@ -21,7 +21,7 @@ import logging
 import os
 import re
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import torch
@@ -126,7 +126,8 @@ def run_settings(cfg: ImproveConfig) -> dict:
                                   "trainer": {k: getattr(cfg.trainer, k) for k in ("lr", "weight_decay", "grad_clip",
                                                                                    "ema_decay", "ema_warmup",
                                                                                    "lr_schedule", "lr_warmup_steps")},
-                                  "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture)},
+                                  "human_mixture": None if cfg.human_mixture is None else list(cfg.human_mixture),
+                                  "human_variability": asdict(cfg.human_variability)},
                                  default=str))
 
 
@@ -254,15 +255,41 @@ def finish_redo(out: Path, redo: dict | None, store, done: dict, wandb: bool = F
 
 def read_run(run: str | os.PathLike) -> tuple[ImproveConfig, dict]:
     """A ``dgacrl improve`` run directory's ``(cfg, done)`` from its ``stages.json``: ``cfg`` carries the run's
-    task, robot, method and seed (``out`` = ``run``; other settings are ``ImproveConfig``'s defaults, which
-    stages.json does not record), ``done`` the finished stages' results. For analysis tools."""
+    task, robot, method, seed, profile and the settings it recorded (``run_settings``: dgac, cfgrl, awr,
+    guidance, execute, ...; a run made before they were recorded gets ``ImproveConfig``'s defaults for them),
+    ``out`` = ``run``; ``done`` the finished stages' results. For analysis tools."""
     path = Path(run) / "stages.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: {run} is not a `dgacrl improve` run directory.")
     state = read_json(path, STAGES_FIX)
     c = state["config"]
-    return ImproveConfig(task=c["task"], robot=c["robot"], method=c["method"], seed=c["seed"], out=str(run)), \
-        state["done"]
+    cfg = ImproveConfig(task=c["task"], robot=c["robot"], method=c["method"], seed=c["seed"], out=str(run))
+    return recorded_settings(cfg, c), state["done"]
+
+
+def recorded_settings(cfg: ImproveConfig, config: dict) -> ImproveConfig:
+    """``cfg`` with the profile, model and ``run_settings`` that a run's ``stages.json`` ``config`` recorded
+    (fields it does not know, e.g. of a later version, are left at ``cfg``'s)."""
+    def merged(obj, saved: dict | None):
+        if not saved:
+            return obj
+        known = {f.name for f in fields(obj)}
+        return replace(obj, **{k: v for k, v in saved.items() if k in known})
+
+    s = config.get("settings") or {}
+    cfg = replace(cfg, profile=merged(cfg.profile, config.get("profile")), dgac=merged(cfg.dgac, s.get("dgac")),
+                  cfgrl=merged(cfg.cfgrl, s.get("cfgrl")), awr=merged(cfg.awr, s.get("awr")),
+                  trainer=merged(cfg.trainer, s.get("trainer")),
+                  human_variability=merged(cfg.human_variability, s.get("human_variability")))
+    for name in ("guidance", "execute", "eval_seed", "policy_init", "demo_fraction", "repair_fraction",
+                 "human_mixture"):
+        if name in s:
+            setattr(cfg, name, s[name])
+    if config.get("model") is not None:
+        cfg.model = config["model"]
+    if "value_folds" in config:
+        cfg.value_folds = config["value_folds"]
+    return cfg
 
 
 def start_bundle(run: str | os.PathLike, k: int) -> Path:
@@ -318,7 +345,8 @@ def _fill_pretrain_cache(cfg: ImproveConfig, root: Path) -> Path:
     if missing > 0:
         log(f"recording {missing} human-video episodes (floating hand, mixture {mixture}) -> {root / 'human'}")
         record_corpus(RecordHumanConfig(out=str(root / "human"), episodes=missing, seed=0,
-                                        mixture=[f"{t}:{w}" for t, w in mixture.items()]))
+                                        mixture=[f"{t}:{w}" for t, w in mixture.items()],
+                                        variability=cfg.human_variability))
     log(f"pretraining pi, f, V for {p.pretrain_steps} steps")
     run_pretrain(PretrainConfig(
         data=str(root / "human"), out=str(root), seed=0, val_fraction=0.1, model=cfg.model,
@@ -349,7 +377,7 @@ def pretrain_cache_key(cfg: ImproveConfig) -> str:
     """Cache key of the human-pretrained bundle: the corpus (size, mixture) and the training settings, not
     the task or robot, so runs of every task share one model pretrained on one mixture (e.g. ``[all]``).
     The Box-family default mixture adds nothing to it; ``SIM_VERSION`` (the simulation that records the corpus) does."""
-    from dgacrl.config import RecordHumanConfig, parse_mixture
+    from dgacrl.config import HumanVariabilityConfig, RecordHumanConfig, parse_mixture
     from dgacrl.envs import SIM_VERSION
 
     p = cfg.profile
@@ -357,6 +385,9 @@ def pretrain_cache_key(cfg: ImproveConfig) -> str:
     mixture = cfg.human_mixture_weights()
     if mixture != parse_mixture(RecordHumanConfig().mixture):
         parts.append(sorted(mixture.items()))
+    variability = asdict(cfg.human_variability)
+    if variability != asdict(HumanVariabilityConfig()):  # the defaults add nothing: existing caches stay valid
+        parts.append({"human_variability": variability})
     return _cache_key(*parts)
 
 

@@ -14,6 +14,13 @@ object and retry), so the robot's episodes, too, hold actions the history does n
 
 Post-contact: a ``PolicyActor`` (receding horizon) conditioned on the proposal's instruction; its live
 history holds the pre-contact frames. The commanded closure is low-passed (``GripperFilter``).
+
+Gripper exploration (``GripperExploration``; not in the paper, docs/deviations.md): in the policy phase the
+robot now and then commands the opposite closure for a few steps (opens what it holds, closes beside what
+it approaches) and then hands the gripper back to the policy. The policy's history always predicts its own
+closure, so without these events f never sees the closure command decide whether an object follows the
+hand, and DGAC's candidates differ in exactly that (docs/results.md, "The dynamics model learns what the
+gripper does").
 """
 
 from __future__ import annotations
@@ -109,6 +116,27 @@ class GripperFilter:
         return self.value
 
 
+#: the events an adaptation episode records: the pre-contact motion's and the policy phase's gripper flips
+ADAPTATION_EVENTS = EVENTS + ("gripper_flip",)
+
+
+@dataclass(frozen=True)
+class GripperExploration:
+    """Closure flips of the policy phase: each policy step, with probability ``prob`` (if none is running),
+    the commanded closure becomes ``1 - c`` for k ~ U{``steps[0]``..``steps[1]``} steps."""
+
+    prob: float = 0.0
+    steps: tuple[int, int] = (3, 8)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"gripper exploration prob must be a probability in [0, 1] (0 disables it), "
+                             f"got {self.prob}.")
+        lo_hi = tuple(self.steps)
+        if len(lo_hi) != 2 or not 1 <= lo_hi[0] <= lo_hi[1]:
+            raise ValueError(f"gripper exploration steps must be [lo, hi] with 1 <= lo <= hi, got {list(lo_hi)}.")
+
+
 class AdaptationController:
     """``act(obs) -> [20]``: the pre-contact motion to ``contact``, then ``actor`` (a ``PolicyActor``, or
     None to stop after pre-contact) with its closure low-passed by ``GripperFilter(gripper_alpha)``.
@@ -116,13 +144,18 @@ class AdaptationController:
     The pre-contact motion carries the action variation of ``cfg`` (re-targeting, near-misses; drawn from
     ``default_rng(variation_seed)``, counts in ``variation``). One instance per episode. After the
     hand-over, ``handover_step`` is the first policy step and ``contact_error`` the measured wrist's
-    distance (m) to the contact at that moment.
+    distance (m) to the contact at that moment. ``explore``: the policy phase's gripper exploration (module
+    docstring; drawn from ``default_rng([variation_seed, 1])``), its events counted as ``gripper_flip``.
     """
 
     def __init__(self, contact: ContactTarget, actor=None, cfg: PreContactConfig = PreContactConfig(),
-                 gripper_alpha: float = 0.5, variation_seed: int = 0):
+                 gripper_alpha: float = 0.5, variation_seed: int = 0,
+                 explore: GripperExploration = GripperExploration()):
         self.contact, self.actor, self.cfg, self.variation_seed = contact, actor, cfg, int(variation_seed)
+        self.explore = explore
         self.gripper = GripperFilter(gripper_alpha, initial=contact.closure)
+        self._explore_rng = np.random.default_rng([self.variation_seed, 1])
+        self._flip_left, self.flips = 0, 0
         self.expert: VariedExpert | None = None
         self.steps = 0
         self.handover_step: int | None = None
@@ -141,13 +174,27 @@ class AdaptationController:
     def reset(self) -> None:
         self.expert, self.steps, self.handover_step, self.contact_error = None, 0, None, None
         self.gripper.value = float(self.contact.closure)
+        self._explore_rng = np.random.default_rng([self.variation_seed, 1])
+        self._flip_left, self.flips = 0, 0
         if self.actor is not None:
             self.actor.reset()
 
     @property
     def variation(self) -> dict[str, int]:
-        """The action variation events of this episode's pre-contact motion."""
-        return dict(self.expert.counts) if self.expert is not None else dict.fromkeys(EVENTS, 0)
+        """The action variation events of this episode: the pre-contact motion's and ``gripper_flip``."""
+        counts = dict(self.expert.counts) if self.expert is not None else dict.fromkeys(EVENTS, 0)
+        return {**counts, "gripper_flip": self.flips}
+
+    def _explored(self, closure: float) -> float:
+        """The policy's commanded ``closure``, flipped while a gripper exploration event runs."""
+        if self._flip_left == 0 and self.explore.prob > 0 and self._explore_rng.random() < self.explore.prob:
+            lo, hi = self.explore.steps
+            self._flip_left = int(self._explore_rng.integers(lo, hi + 1))
+            self.flips += 1
+        if self._flip_left > 0:
+            self._flip_left -= 1
+            return 1.0 - closure
+        return closure
 
     def act(self, obs: dict) -> np.ndarray:
         if self.expert is None:
@@ -166,6 +213,6 @@ class AdaptationController:
                 wrist = np.asarray(obs[keys.WRIST][:3], dtype=np.float64)
                 self.contact_error = float(np.linalg.norm(wrist - self.contact.position))
             action = np.array(self.actor.act(obs), dtype=np.float32)
-            action[9] = action[19] = self.gripper(action[9])
+            action[9] = action[19] = self.gripper(self._explored(float(action[9])))
         self.steps += 1
         return action
