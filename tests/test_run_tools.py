@@ -83,8 +83,10 @@ def test_dgac_ground_truth_tool(pretrained, tmp_path):
 
 
 
-def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
-    """tools/value_ranking.py end to end: a tiny DGAC run, its probe dump, value models re-trained and scored."""
+def test_value_and_dynamics_ranking_tools_on_a_probe_dump(pretrained, tmp_path, capsys):
+    """tools/value_ranking.py and tools/dynamics_ranking.py end to end: a tiny DGAC run, its probe dump, value
+    models re-trained and scored; f re-trained (with more episodes), the dump re-predicted and written again."""
+    import tools.dynamics_ranking as dynamics_ranking
     import tools.value_ranking as value_ranking
 
     out = tmp_path / "run"
@@ -101,6 +103,23 @@ def test_value_ranking_tool_on_a_probe_dump(pretrained, tmp_path, capsys):
                 "| iteration's V on the kinematic prediction", "| feature MLP on the kinematic prediction |",
                 "| 2 steps, td 10, {'relative_effector': False, 'point_frames': None}, mean of 2 seeds |"):
         assert row in text, row
+    assert "V(f), closure (" in text and "V(f), dgac_vs_dgac (" in text  # the per-class columns
+
+    new = tmp_path / "dump_f.pt"
+    human = pretrained.parent / "human"  # the tiny human corpus: more episodes for f
+    assert dynamics_ranking.main([str(out), "--iteration", "1", "--dump", str(dump), "--steps", "0,2",
+                                  "--data", str(human), "--out", str(new)]) == 0
+    text = capsys.readouterr().out
+    for row in ("| dump (f as the probe had it) |", "| f + 0 steps |", "| f + 2 steps (+ 1 data dirs) |"):
+        assert row in text, row
+    from dgacrl.eval.probe import load_dump
+
+    old_records, new_records = load_dump(dump)["records"], load_dump(new)["records"]
+    assert len(new_records) == len(old_records) and "dynamics_ranking" in load_dump(new)["settings"]
+    assert new_records[0]["predicted"]["tokens"].shape == old_records[0]["predicted"]["tokens"].shape
+    assert value_ranking.main([str(out), "--iteration", "1", "--dump", str(new), "--steps", ""]) == 0
+    with pytest.raises(SystemExit, match="no episodes there"):
+        dynamics_ranking.main([str(out), "--dump", str(dump), "--steps", "0", "--data", str(tmp_path / "empty")])
 
 
 def _filtered_episodes(data: str) -> int:
