@@ -119,3 +119,20 @@ def test_improve_human_variability_keys_the_pretraining_and_is_validated():
     assert drop._human_config().variability.drop_prob == 0.3
     with pytest.raises(ValueError, match=r"human_variability\.drop_prob must be a probability"):
         replace(base, human_variability=HumanVariabilityConfig(drop_prob=1.5)).validate()
+
+
+def test_bench_dgac_counts_the_work_of_a_corrected_state():
+    """tools/bench_dgac.py --flops: the GFLOP per state of each phase grow with the policy's Euler steps (the
+    composed field costs two policy passes per step and candidate), and the matmul rate is positive."""
+    from argparse import Namespace
+
+    import tools.bench_dgac as bench
+
+    models, succ, fail = bench.synthetic_setup(Namespace(preset="cpu", bank=64, states=4))
+    dgac = bench.transform(models, succ, n_candidates=4, batch_size=4)
+    five = bench.flops_per_state(models, dgac, fail, (5, 1), 4)
+    three = bench.flops_per_state(models, dgac, fail, (3, 1), 4)
+    assert all(x > 0 for x in five) and five[1:] == pytest.approx(three[1:])  # dynamics and value: unchanged
+    assert five[0] / three[0] == pytest.approx(5 / 3, rel=0.15)  # the policy's passes: per Euler step
+    assert all(p.requires_grad for p in models.parameters())  # restored after counting
+    assert bench.matmul_gflops(1, 32, seconds=0.05) > 0

@@ -108,9 +108,10 @@ def test_value_and_dynamics_ranking_tools_on_a_probe_dump(pretrained, tmp_path, 
     new = tmp_path / "dump_f.pt"
     human = pretrained.parent / "human"  # the tiny human corpus: more episodes for f
     assert dynamics_ranking.main([str(out), "--iteration", "1", "--dump", str(dump), "--steps", "0,2",
-                                  "--data", str(human), "--out", str(new)]) == 0
+                                  "--data", str(human), "--set", "visual_weight=10", "--out", str(new)]) == 0
     text = capsys.readouterr().out
-    for row in ("| dump (f as the probe had it) |", "| f + 0 steps |", "| f + 2 steps (+ 1 data dirs) |"):
+    for row in ("| dump (f as the probe had it) |", "| f + 0 steps |", "| f + 2 steps (+ 1 data dirs), {'visual_weight': 10} |",
+                "closure of a least-squares line"):
         assert row in text, row
     from dgacrl.eval.probe import load_dump
 
@@ -118,6 +119,8 @@ def test_value_and_dynamics_ranking_tools_on_a_probe_dump(pretrained, tmp_path, 
     assert len(new_records) == len(old_records) and "dynamics_ranking" in load_dump(new)["settings"]
     assert new_records[0]["predicted"]["tokens"].shape == old_records[0]["predicted"]["tokens"].shape
     assert value_ranking.main([str(out), "--iteration", "1", "--dump", str(new), "--steps", ""]) == 0
+    with pytest.raises(SystemExit, match="only .*visual_weight.* can change"):
+        dynamics_ranking.main([str(out), "--dump", str(dump), "--steps", "0", "--set", "width=64"])
     with pytest.raises(SystemExit, match="no episodes there"):
         dynamics_ranking.main([str(out), "--dump", str(dump), "--steps", "0", "--data", str(tmp_path / "empty")])
 

@@ -2,7 +2,7 @@
 optionally the adaptation of f and V on them.
 
     OMP_NUM_THREADS=1 python tools/adaptation_success.py BUNDLE [--episodes 20] [--embodiment franka]
-        [--seed 0] [--out DIR] [--adapt-steps 0] [--adapt-out DIR] [--threads 1]
+        [--seed 0] [--out DIR] [--gripper-exploration 0.05] [--adapt-steps 0] [--adapt-out DIR] [--threads 1]
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from dgacrl.eval.stats import wilson_interval
-    from dgacrl.improve.adaptation import adapt_models, collect_adaptation_episodes
+    from dgacrl.improve.adaptation import AdaptationConfig, adapt_models, collect_adaptation_episodes
+    from dgacrl.improve.precontact import GripperExploration
     from dgacrl.train.bundle import load_bundle
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -25,6 +26,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--embodiment", default="franka")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="save the episodes here (resumable)")
+    parser.add_argument("--gripper-exploration", type=float, default=0.0,
+                        help="per policy step, the probability of a closure flip (AdaptationConfig.gripper_exploration)")
     parser.add_argument("--adapt-steps", type=int, default=0)
     parser.add_argument("--adapt-out", default="outputs/adapt", help="logs, checkpoints and models.pt of adapt")
     parser.add_argument("--threads", type=int, default=1)
@@ -37,7 +40,8 @@ def main(argv: list[str] | None = None) -> dict:
               flush=True)
 
     eps = collect_adaptation_episodes(models, info, args.episodes, embodiment=args.embodiment, seed=args.seed,
-                                      out_dir=args.out, progress=progress)
+                                      out_dir=args.out, progress=progress,
+                                      cfg=AdaptationConfig(gripper_exploration=GripperExploration(args.gripper_exploration)))
     s = eps.stats
     lo, hi = wilson_interval(s["successes"], s["episodes"])
     print(f"adaptation episodes on {args.embodiment}: {s['successes']}/{s['episodes']} successes "

@@ -1,6 +1,6 @@
 """Throughput of DGAC (corrected failed states per second) at a model preset, and the effect of Euler steps.
 
-    OMP_NUM_THREADS=2 python tools/bench_dgac.py [--preset cpu] [--bank 2000] [--states 64] [--batch 32]
+    OMP_NUM_THREADS=2 python tools/bench_dgac.py [--preset cpu] [--bank 2000] [--states 64] [--batch 32] [--flops]
         [--single 8] [--candidates 16] [--steps 10/10,5/2,5/1,3/1,2/1] [--bf16] [--threads 2] [--reps 2]
         [--frames absolute,failed]               # DGACConfig.reference_frame values to time
         [--bundle models.pt --episodes DIR]      # trained models + recorded episodes instead of synthetic
@@ -82,24 +82,76 @@ def states_per_s(dgac: DGACTransform, fail, reps: int = 1) -> tuple[float, float
     return best, float(out[keys.VALUE_GAIN].mean())
 
 
+def phases(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int) -> list:
+    """The three phases of a batched chunk of ``fail`` as callables, run in order: encode + sample the composed
+    field, dynamics predict, value score."""
+    pol, dyn, val = models["policy"], models["dynamics"], models["value"]
+    noise = C.draw_noise(torch.Generator().manual_seed(0), len(fail), n, (pol.horizon, pol.action_dim),
+                         (dyn.Lz, dyn.D), (dyn.Lp, dyn.Hp))
+    out = {}
+
+    def sample():
+        ref = dgac.reference_context(fail, torch.arange(len(fail)))  # h~: gathered, or encoded per state
+        out["chunks"] = C.sample_candidates(pol, pol.encode(fail, indicator=dgac.cfg.indicator), ref, noise.w_n,
+                                            noise.eps_a, steps[0])
+
+    def predict():
+        out["z"], out["p"] = dyn.predict(fail, out["chunks"], steps=steps[1], noise=(noise.eps_z, noise.eps_p))
+
+    def score():
+        val.score_predictions(fail, out["z"].float(), out["p"].float(), wrist=out["chunks"][:, :, -1])
+
+    return [sample, predict, score]
+
+
 @torch.no_grad()
 def breakdown(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int) -> tuple[float, float, float]:
     """Seconds per batched chunk of ``fail``: (encode + sample composed field, dynamics predict, value score)."""
-    pol, dyn, val = models["policy"], models["dynamics"], models["value"]
-    cfg = dgac.cfg
-    noise = C.draw_noise(torch.Generator().manual_seed(0), len(fail), n, (pol.horizon, pol.action_dim),
-                         (dyn.Lz, dyn.D), (dyn.Lp, dyn.Hp))
+    times = []
     with dgac._autocast():
-        t0 = time.perf_counter()
-        ref = dgac.reference_context(fail, torch.arange(len(fail)))  # h~: gathered, or encoded per state
-        chunks = C.sample_candidates(pol, pol.encode(fail, indicator=cfg.indicator), ref, noise.w_n, noise.eps_a,
-                                     steps[0])
-        t1 = time.perf_counter()
-        z, p = dyn.predict(fail, chunks, steps=steps[1], noise=(noise.eps_z, noise.eps_p))
-        t2 = time.perf_counter()
-        val.score_predictions(fail, z.float(), p.float(), wrist=chunks[:, :, -1])
-        t3 = time.perf_counter()
-    return t1 - t0, t2 - t1, t3 - t2
+        for phase in phases(models, dgac, fail, steps, n):
+            t0 = time.perf_counter()
+            phase()
+            times.append(time.perf_counter() - t0)
+    return tuple(times)
+
+
+def flops_per_state(models, dgac: DGACTransform, fail, steps: tuple[int, int], n: int) -> tuple[float, ...]:
+    """GFLOP per failed state of each phase (``phases``), counted by ``torch.utils.flop_counter`` (matmuls,
+    attention, convolutions: the work that bounds a CPU). The parameters' ``requires_grad`` is off while
+    counting (the counter's module tracker needs it so under no_grad) and restored after."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    params = [p for p in models.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    out = []
+    try:
+        with torch.no_grad():
+            for phase in phases(models, dgac, fail, steps, n):
+                with FlopCounterMode(display=False) as counter:
+                    phase()
+                out.append(counter.get_total_flops() / len(fail) / 1e9)
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+    return tuple(out)
+
+
+def matmul_gflops(threads: int, width: int, seconds: float = 2.0) -> float:
+    """This machine's dense fp32 matmul rate (GFLOP/s) at ``threads`` on the models' shapes: ``[4096, W] @ [W, 4W]``."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        a, b = torch.randn(4096, width), torch.randn(width, 4 * width)
+        a @ b
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            a @ b
+            n += 1
+        return 2 * 4096 * width * 4 * width * n / (time.perf_counter() - t0) / 1e9
+    finally:
+        torch.set_num_threads(before)
 
 
 def spearman(a, b) -> float:
@@ -152,6 +204,9 @@ def main() -> None:
     ap.add_argument("--episodes", default=None, help="episode directory for --bundle (success flags split it)")
     ap.add_argument("--reps", type=int, default=2, help="timed repetitions; the best is reported (shared CPUs)")
     ap.add_argument("--no-fidelity", action="store_true")
+    ap.add_argument("--flops", action="store_true",
+                    help="also the GFLOP per corrected state of each configuration, this machine's matmul rate at "
+                         "--threads, and the states/s that rate allows (the compute ceiling of the goal)")
     ap.add_argument("--frames", default=DGACConfig().reference_frame,
                     help="DGACConfig.reference_frame values, comma-separated (absolute: h~ encoded once per bank "
                          "window; failed: per failed state, in its frame)")
@@ -174,6 +229,10 @@ def main() -> None:
         header += " | rms vs 10 (m) [spread]  rho(V)  argmax=="
     print(header)
     floor = None
+    if args.flops:
+        rate = matmul_gflops(args.threads, models["policy"].cfg.width)
+        print(f"matmul rate at {args.threads} thread(s): {rate:.0f} GFLOP/s ([4096, W] @ [W, 4W], W = "
+              f"{models['policy'].cfg.width}); a configuration's ceiling = rate / its GFLOP per state")
     grid = [(b, pd, fr) for b in ((False, True) if args.bf16 else (False,)) for pd in pairs
             for fr in args.frames.split(",")]
     for bf16, (P, D), frame in grid:
@@ -189,6 +248,10 @@ def main() -> None:
             f = fidelity(models, dgac, fail[: min(32, len(fail))], (P, D), args.candidates)
             line += f" | {f['rms_m']:.4f} [{f['spread_m']:.4f}]  {f['spearman']:6.3f}  {f['argmax_agree']:.2f}"
             floor = floor or f
+        if args.flops:
+            fl = flops_per_state(models, dgac, fail[: args.batch], (P, D), args.candidates)
+            line += (f" | {sum(fl):.2f} GFLOP/state (policy {fl[0]:.2f}, dynamics {fl[1]:.2f}, value {fl[2]:.2f}); "
+                     f"ceiling {rate / sum(fl):.0f} st/s")
         print(line, flush=True)
     if floor is not None:
         print(f"noise floor: 10/10 vs 10/10 with another dynamics noise: rho(V) {floor['floor_spearman']:.3f}, "

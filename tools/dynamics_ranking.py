@@ -13,13 +13,14 @@ shared by its candidates) and prints, against the same outcomes:
   ``tools/value_ranking.py --feature-baseline``: what the predictions allow with that inductive bias);
 - the error of the predicted closure (effector token) against the really reached one, for the closure-flip
   candidates and for the others, and the height error of the objects for the closure flips (does f know
-  that an opened hand lets go?).
+  that an opened hand lets go?); and the same closure error of a least-squares line on the closure at t and
+  the chunk's commanded closures, fitted on f's training windows (``closure_baseline``): what f could know.
 
 Row ``dump`` is f as the probe had it; ``--steps 0`` re-predicts with the iteration's f unchanged (a control
 for the noise draw). ``--out FILE`` writes the dump with the new predictions, for ``tools/value_ranking.py``.
 
     python tools/dynamics_ranking.py RUN --iteration 1 --dump PD.pt --steps 0,1000 [--data DIR ...] [--lr 1e-4]
-        [--seed 0] [--out PD_new.pt]
+        [--set visual_weight=100] [--seed 0] [--out PD_new.pt]
 """
 
 from __future__ import annotations
@@ -43,15 +44,23 @@ from dgacrl.dgac import candidates as C
 from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_accuracy, pair_classes
 from dgacrl.eval.ranking import Outcomes, fit_feature_mlp, score
 from dgacrl.geometry import CLOSURE
-from dgacrl.world_state import is_effector
+from dgacrl.world_state import TOKEN_ARTICULATION, is_effector
 
 
-def fine_tune(models: dict, train: EpisodeWindows, steps: int, tcfg, seed: int) -> nn.Module:
-    """A copy of ``models["dynamics"]`` trained ``steps`` more on ``train`` (dynamics loss only)."""
+#: DynamicsConfig fields ``--set`` may change: they act in the loss only, so the trained weights still fit
+TRAINING_FIELDS = ("visual_weight", "tau_zero_prob", "tau_dist")
+
+
+def fine_tune(models: dict, train: EpisodeWindows, steps: int, tcfg, seed: int, overrides: dict | None = None
+              ) -> nn.Module:
+    """A copy of ``models["dynamics"]`` trained ``steps`` more on ``train`` (dynamics loss only), with the
+    ``TRAINING_FIELDS`` of ``overrides`` applied to its config."""
     from dgacrl.train.fit import fit
     from dgacrl.train.module import LossWeights
 
     f = copy.deepcopy(models["dynamics"])
+    if overrides:
+        f.cfg = replace(f.cfg, **overrides)
     if steps:
         trio = nn.ModuleDict({"policy": models["policy"], "dynamics": f, "value": models["value"]})
         with tempfile.TemporaryDirectory() as tmp:
@@ -92,6 +101,29 @@ def gripper_errors(records: list[dict], which: str = "predicted") -> dict[str, f
     return {"closure_error_flips": mean(flip), "closure_error_others": mean(other), "object_height_error_flips": mean(height)}
 
 
+def _effector_closure(tokens: torch.Tensor) -> torch.Tensor:
+    """``z [B, Lz, D] -> [B]``: the closure of the (first) effector token."""
+    return tokens[:, int(is_effector(tokens[0]).nonzero()[0]), TOKEN_ARTICULATION]
+
+
+def closure_baseline(train: EpisodeWindows, records: list[dict]) -> list[dict]:
+    """``records`` with ``"predicted"``'s wrist closure replaced by a least-squares line on [closure at t, the
+    chunk's H commanded closures (hand 0), 1], fitted on the effector token's closure at t+H-1 of ``train``."""
+    td = train.__getitems__(torch.arange(len(train)))
+
+    def design(tokens, chunks):
+        return torch.cat([_effector_closure(tokens)[:, None], chunks[:, :, CLOSURE], torch.ones(len(chunks), 1)], 1)
+
+    w = torch.linalg.lstsq(design(td[keys.TOKENS], td[keys.ACTION_CHUNK]),
+                           _effector_closure(td[keys.FUTURE_TOKENS])[:, None]).solution
+    out = []
+    for r in records:
+        wrist = r["predicted"][keys.WRIST].clone()
+        wrist[:, CLOSURE] = (design(r["current"][keys.TOKENS], r["chunks"].float()) @ w)[:, 0].clamp(0.0, 1.0)
+        out.append({**r, "predicted": {**r["predicted"], keys.WRIST: wrist}})
+    return out
+
+
 def row(value: nn.Module, mlp_scored, records: list[dict], outcomes: Outcomes) -> dict:
     """The figures of ``records``' ``"predicted"`` states (module docstring)."""
     v_f = score(value, records, "predicted")
@@ -100,7 +132,7 @@ def row(value: nn.Module, mlp_scored, records: list[dict], outcomes: Outcomes) -
               for c, keep in outcomes.classes.items()},
            **gripper_errors(records)}
     if mlp_scored is not None:
-        fig["pair_mlp_f"] = pair_accuracy(mlp_scored("predicted", "predicted"), outcomes.success).accuracy
+        fig["pair_mlp_f"] = pair_accuracy(mlp_scored("predicted", "predicted", records), outcomes.success).accuracy
     return fig
 
 
@@ -112,12 +144,20 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", default="0,1000", help="fine-tuning budgets of f, comma-separated (0: unchanged)")
     ap.add_argument("--data", action="append", default=[], help="more episodes to train f on (a directory)")
     ap.add_argument("--lr", type=float, default=None, help="learning rate (default: the run's trainer lr)")
+    ap.add_argument("--set", action="append", default=[],
+                    help=f"DynamicsConfig overrides of the fine-tuning, key=value,... (one of {list(TRAINING_FIELDS)})")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-feature-baseline", action="store_true", help="skip the feature MLP column")
     ap.add_argument("--out", default=None, help="write the dump with the last budget's predictions")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    from dgacrl.config import parse_assignments
     from dgacrl.improve.loop import _trainer_cfg
+
+    overrides = parse_assignments([kv for group in args.set for kv in group.split(",")])
+    if set(overrides) - set(TRAINING_FIELDS):
+        raise SystemExit(f"--set {sorted(set(overrides) - set(TRAINING_FIELDS))}: only {list(TRAINING_FIELDS)} can change "
+                         "for a fine-tuning (the others change the architecture).")
 
     dump = load_dump(args.dump)
     records = dump["records"]
@@ -149,10 +189,14 @@ def main(argv=None) -> int:
     steps_f, pose = int(cfg.dgac.dynamics_steps), cfg.dgac.wrist_pose
     new = records
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
-        f = fine_tune(models, train, steps, tcfg, args.seed)
+        f = fine_tune(models, train, steps, tcfg, args.seed, overrides)
         new = [{**r, "predicted": p} for r, p in zip(records, predict(f, records, steps_f, pose, args.seed), strict=True)]
-        rows.append((f"f + {steps} steps" + (f" (+ {len(args.data)} data dirs)" if args.data and steps else ""),
+        rows.append((f"f + {steps} steps" + (f" (+ {len(args.data)} data dirs)" if args.data and steps else "")
+                     + (f", {overrides}" if overrides and steps else ""),
                      row(value, mlp, new, outcomes)))
+    line = gripper_errors(closure_baseline(train, records))
+    print(f"closure of a least-squares line on [closure at t, the chunk's closures] (f's training windows): error "
+          f"{line['closure_error_flips']:.3f} on the closure flips, {line['closure_error_others']:.3f} on the others")
     if args.out:
         v_f = score(value, new, "predicted")
         torch.save({"settings": {**dump["settings"], "dynamics_ranking": {"data": args.data, "steps": args.steps,

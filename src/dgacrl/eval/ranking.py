@@ -69,9 +69,9 @@ def hand_relative_features(tokens, points, wrist, g: int = 4):
 
 def fit_feature_mlp(train: EpisodeWindows, records: list[dict], seed: int):
     """A plain MLP (64 hidden units, 800 full-batch AdamW steps) on ``hand_relative_features`` of the current
-    frame with the episode's success as a logistic target, fitted on ``train`` -> ``scored(objects, wrist)``: its
-    ``[S, K]`` scores of ``records`` with the objects of their state ``objects`` and the wrist of ``wrist``
-    ("reached" / "predicted" / "kinematic")."""
+    frame with the episode's success as a logistic target, fitted on ``train`` -> ``scored(objects, wrist,
+    on=None)``: its ``[S, K]`` scores of ``records`` (or of the records ``on``) with the objects of their state
+    ``objects`` and the wrist of ``wrist`` ("reached" / "predicted" / "kinematic")."""
     td = train.__getitems__(torch.arange(len(train)))
     x = hand_relative_features(td[keys.TOKENS], td[keys.POINTS], td[keys.WRIST])
     y = train.ep_success[td[keys.EPISODE]].float()
@@ -85,10 +85,10 @@ def fit_feature_mlp(train: EpisodeWindows, records: list[dict], seed: int):
         loss.backward()
         opt.step()
 
-    def scored(objects: str, wrist: str) -> np.ndarray:
+    def scored(objects: str, wrist: str, on: list[dict] | None = None) -> np.ndarray:
         with torch.no_grad():
             return np.stack([mlp((hand_relative_features(r[objects][keys.TOKENS], r[objects][keys.POINTS],
                                                          r[wrist][keys.WRIST]) - mu) / sd).squeeze(-1).numpy()
-                             for r in records])
+                             for r in (records if on is None else on)])
 
     return scored

@@ -23,7 +23,7 @@ from the episode's own generator (so an episode stays reproducible from its seed
   followed by an opening where the lift ended (the object falls), then the grasp again from its approach
   (its waypoints read the object where it landed) and the lift again. Without it the only releases a corpus
   holds are the task's own, at its goal, so a dynamics model can learn *where* objects are let go instead of
-  *what opening the hand does* (docs/results.md, "The dynamics model and the gripper").
+  *what opening the hand does* (docs/results.md, "What the closure decides").
 
 ``counts`` holds the events that actually happened in the episode (recorded in the episode metadata).
 The settings object is any object with (some of) the fields above (``HumanVariabilityConfig``,

@@ -19,8 +19,8 @@ Gripper exploration (``GripperExploration``; not in the paper, docs/deviations.m
 robot now and then commands the opposite closure for a few steps (opens what it holds, closes beside what
 it approaches) and then hands the gripper back to the policy. The policy's history always predicts its own
 closure, so without these events f never sees the closure command decide whether an object follows the
-hand, and DGAC's candidates differ in exactly that (docs/results.md, "The dynamics model learns what the
-gripper does").
+hand, and DGAC's candidates differ in exactly that (docs/results.md, "What the closure decides"). Measured:
+too few of the flips come while the policy holds something to change f; off by default.
 """
 
 from __future__ import annotations
