@@ -46,7 +46,7 @@ def test_each_fold_model_is_fine_tuned_without_its_fold(monkeypatch):
             return 18
 
     seen = []
-    monkeypatch.setattr(fit_module, "fit", lambda trio, train, weights, steps, out, cfg, seed=0: seen.append(
+    monkeypatch.setattr(fit_module, "fit", lambda trio, train, weights, steps, out, cfg, seed=0, resume=True: seen.append(
         (trio["value"], set(Windows.frame_episode[train.indices].tolist()), weights)))
     value = nn.Linear(2, 1)
     cf = fit_crossfit_values(value, {"policy": nn.Linear(1, 1), "dynamics": nn.Linear(1, 1)}, Windows(), 2, 5,

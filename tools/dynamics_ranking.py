@@ -42,7 +42,7 @@ from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac import candidates as C
 from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_accuracy, pair_classes
-from dgacrl.eval.ranking import Outcomes, fit_feature_mlp, score
+from dgacrl.eval.ranking import Outcomes, fit_feature_mlp, pair_figures, score
 from dgacrl.geometry import CLOSURE
 from dgacrl.world_state import TOKEN_ARTICULATION, is_effector
 
@@ -55,17 +55,14 @@ def fine_tune(models: dict, train: EpisodeWindows, steps: int, tcfg, seed: int, 
               ) -> nn.Module:
     """A copy of ``models["dynamics"]`` trained ``steps`` more on ``train`` (dynamics loss only), with the
     ``TRAINING_FIELDS`` of ``overrides`` applied to its config."""
-    from dgacrl.train.fit import fit
-    from dgacrl.train.module import LossWeights
+    from dgacrl.train.fit import fit_one
 
     f = copy.deepcopy(models["dynamics"])
     if overrides:
         f.cfg = replace(f.cfg, **overrides)
     if steps:
-        trio = nn.ModuleDict({"policy": models["policy"], "dynamics": f, "value": models["value"]})
         with tempfile.TemporaryDirectory() as tmp:
-            fit(trio, train, LossWeights(policy=0.0, dynamics=1.0, value=0.0, td=0.0), steps, tmp, tcfg, seed=seed,
-                resume=False)
+            fit_one(models, "dynamics", f, train, steps, tmp, tcfg, seed=seed, resume=False)
     return f.eval()
 
 
@@ -126,11 +123,7 @@ def closure_baseline(train: EpisodeWindows, records: list[dict]) -> list[dict]:
 
 def row(value: nn.Module, mlp_scored, records: list[dict], outcomes: Outcomes) -> dict:
     """The figures of ``records``' ``"predicted"`` states (module docstring)."""
-    v_f = score(value, records, "predicted")
-    fig = {"pair_v_f": pair_accuracy(v_f, outcomes.success).accuracy,
-           **{f"pair_v_f_{c}": pair_accuracy(v_f, outcomes.success, keep).accuracy
-              for c, keep in outcomes.classes.items()},
-           **gripper_errors(records)}
+    fig = {**pair_figures(score(value, records, "predicted"), outcomes, "v_f"), **gripper_errors(records)}
     if mlp_scored is not None:
         fig["pair_mlp_f"] = pair_accuracy(mlp_scored("predicted", "predicted", records), outcomes.success).accuracy
     return fig

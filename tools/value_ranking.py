@@ -52,7 +52,6 @@ from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_clas
 from dgacrl.eval.ranking import Outcomes, figures, fit_feature_mlp, score
 from dgacrl.world_state import effector_hands, effector_point_count, effector_points, effector_tokens, is_effector
 from dgacrl.train.bundle import load_bundle
-from dgacrl.train.module import LossWeights
 
 
 def feature_baseline_rows(scored, outcomes: Outcomes) -> list:
@@ -121,7 +120,7 @@ def wrist_variants(value: nn.Module, records: list[dict], outcomes: Outcomes) ->
 def train_value(init_models, models, train, overrides: dict, steps: int, td: float, tcfg, seed: int) -> nn.Module:
     """A copy of the initial V (with ``overrides`` applied; weights kept where shapes agree) fine-tuned ``steps``
     on ``train`` (MSE + ``td`` x TD), seeded by ``seed``."""
-    from dgacrl.train.fit import fit
+    from dgacrl.train.fit import fit_one
 
     value = copy.deepcopy(init_models["value"])
     if overrides:
@@ -132,11 +131,8 @@ def train_value(init_models, models, train, overrides: dict, steps: int, td: flo
         value = fresh
         idx = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed))[:2048]
         value.fit_relative(train.__getitems__(idx))
-    trio = nn.ModuleDict({"policy": models["policy"], "dynamics": models["dynamics"], "value": value})
     with tempfile.TemporaryDirectory() as tmp:
-        fit(trio, train, LossWeights(policy=0.0, dynamics=0.0, value=1.0, td=td), steps, tmp, tcfg, seed=seed,
-            resume=False)
-    return value
+        return fit_one(models, "value", value, train, steps, tmp, tcfg, td=td, seed=seed, resume=False)
 
 
 def main(argv=None) -> int:
@@ -211,9 +207,9 @@ def main(argv=None) -> int:
               f"AUC {fig['auc_v_real']:.3f}; {time.perf_counter() - t0:.0f} s", flush=True)
 
     print(f"\n{len(records)} states, {rows[0][1]['pairs']} pairs (dump {args.dump})")
-    counts = {c: int((keep & (outcomes.success[:, :, None] != outcomes.success[:, None, :])).sum()) // 2
-              for c, keep in outcomes.classes.items()}
-    print("| value model | pair V(real) | pair V(f) | " + " | ".join(f"V(f), {c} ({counts[c]})" for c in PAIR_CLASSES)
+    counts = rows[0][1]  # "pairs_CLASS": the same for every row (the dump's outcomes)
+    print("| value model | pair V(real) | pair V(f) | " + " | ".join(f"V(f), {c} ({counts[f'pairs_{c}']})"
+                                                                     for c in PAIR_CLASSES)
           + " | AUC V(real) |\n|---|---|---|" + "---|" * len(PAIR_CLASSES) + "---|")
     for name, fig in rows:
         print(f"| {name} | {100 * fig['pair_v_real']:.1f}% | {100 * fig['pair_v_f']:.1f}% | "

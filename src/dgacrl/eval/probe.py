@@ -513,13 +513,14 @@ def summarize(records: list[StateRecord], settings: dict | None = None, seconds:
     """The probe's figures over ``records`` (see ``ProbeResult``)."""
     k = len(records[0].kinds) if records else 0
     success = np.array([r.success for r in records], bool).reshape(len(records), k)
-    by_f = pair_accuracy(np.array([r.v_of_f for r in records]).reshape(len(records), k), success)
-    by_real = pair_accuracy(np.array([r.v_of_real for r in records]).reshape(len(records), k), success)
+    v_f = np.array([r.v_of_f for r in records]).reshape(len(records), k)
+    v_real = np.array([r.v_of_real for r in records]).reshape(len(records), k)
+    by_f, by_real = pair_accuracy(v_f, success), pair_accuracy(v_real, success)
     by_class = {}
     for name, keep in (pair_classes([r.kinds for r in records]) if records else {}).items():
-        f_c = pair_accuracy(np.array([r.v_of_f for r in records]), success, keep)
+        f_c = pair_accuracy(v_f, success, keep)
         by_class[name] = {"pairs": f_c.pairs, "v_of_f": f_c.accuracy,
-                          "v_of_real": pair_accuracy(np.array([r.v_of_real for r in records]), success, keep).accuracy}
+                          "v_of_real": pair_accuracy(v_real, success, keep).accuracy}
     kinds = np.array([kind for r in records for kind in r.kinds])
     flat = success.ravel()
     groups = [g for g in GROUPS[1:] if any(g in r.error_f for r in records)]

@@ -48,14 +48,23 @@ class Outcomes(NamedTuple):
     classes: dict[str, np.ndarray]
 
 
+def pair_figures(score: np.ndarray, outcomes: Outcomes, name: str) -> dict:
+    """``score [S, K]`` -> ``{"pair_NAME": accuracy over all pairs, "pair_NAME_CLASS": per class of pair}`` and
+    the pair counts (``"pairs"``, ``"pairs_CLASS"``)."""
+    out = {}
+    for c, keep in [("", None), *outcomes.classes.items()]:
+        got = pair_accuracy(score, outcomes.success, keep)
+        suffix = f"_{c}" if c else ""
+        out[f"pair_{name}{suffix}"], out[f"pairs{suffix}"] = got.accuracy, got.pairs
+    return out
+
+
 def figures(v_real: np.ndarray, v_f: np.ndarray, outcomes: Outcomes) -> dict:
-    """Pair accuracies of ``v_real``, ``v_f`` ``[S, K]`` (all pairs and, ``pair_v_f_CLASS``, per class of
-    ``PAIR_CLASSES``) and the AUC of ``v_real``."""
-    success = outcomes.success
-    real, by_f = pair_accuracy(v_real, success), pair_accuracy(v_f, success)
-    return {"pairs": real.pairs, "pair_v_real": real.accuracy, "pair_v_f": by_f.accuracy,
-            "auc_v_real": auc(v_real.ravel(), success.ravel()),
-            **{f"pair_v_f_{c}": pair_accuracy(v_f, success, keep).accuracy for c, keep in outcomes.classes.items()}}
+    """Pair accuracies of ``v_real`` (all pairs) and of ``v_f`` ``[S, K]`` (``pair_figures``: all pairs and per
+    class), the pair counts, and the AUC of ``v_real``."""
+    real = pair_accuracy(v_real, outcomes.success)
+    return {**pair_figures(v_f, outcomes, "v_f"), "pairs": real.pairs, "pair_v_real": real.accuracy,
+            "auc_v_real": auc(v_real.ravel(), outcomes.success.ravel())}
 
 
 def hand_relative_features(tokens, points, wrist, g: int = 4):

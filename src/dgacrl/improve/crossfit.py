@@ -99,8 +99,7 @@ def fit_crossfit_values(value: nn.Module, models: nn.ModuleDict, all_set, folds:
     """``K`` copies of ``value`` (the V before this iteration's fine-tuning), ``V_k`` fine-tuned ``steps`` on the
     windows of every episode outside fold ``k`` (MSE + TD ×10, as the paper's fine-tuning) -> ``CrossFitValue``."""
     from dgacrl.data.windows import LabeledWindows
-    from dgacrl.train.fit import fit
-    from dgacrl.train.module import LossWeights
+    from dgacrl.train.fit import fit_one
 
     fold = episode_folds(all_set.ep_success, folds, seed)
     frame_fold = fold[all_set.frame_episode]
@@ -109,9 +108,8 @@ def fit_crossfit_values(value: nn.Module, models: nn.ModuleDict, all_set, folds:
         v_k = copy.deepcopy(value)
         train = LabeledWindows(all_set, torch.nonzero(frame_fold != k).squeeze(-1))
         if steps > 0 and len(train):
-            trio = nn.ModuleDict({"policy": models["policy"], "dynamics": models["dynamics"], "value": v_k})
-            fit(trio, train, LossWeights(policy=0.0, dynamics=0.0, value=1.0, td=10.0), steps,
-                str(Path(out) / f"fold{k}"), trainer_cfg, seed=seed + k)
+            fit_one(models, "value", v_k, train, steps, str(Path(out) / f"fold{k}"), trainer_cfg, td=10.0,
+                    seed=seed + k)
         values.append(v_k.eval())
     return CrossFitValue(values, fold)
 

@@ -69,3 +69,20 @@ def fit(models: nn.ModuleDict, train_set, weights: LossWeights, steps: int, out:
     for m in models.values():
         m.eval()
     return module
+
+
+#: the three models of a bundle, by the name ``LossWeights`` gives their terms
+MODEL_NAMES = ("policy", "dynamics", "value")
+
+
+def fit_one(models, name: str, module: nn.Module, train_set, steps: int, out: str, trainer_cfg, td: float = 0.0,
+            seed: int = 0, resume: bool = True) -> nn.Module:
+    """Train ``module`` in place in ``models``' slot ``name`` ("policy" / "dynamics" / "value") for ``steps``:
+    ``fit`` with only that model's loss term (``td``: the TD weight of a value fit), the other two models as
+    given (a value loss that reads f, ``value.prediction_weight``, uses ``models["dynamics"]``). -> ``module``."""
+    if name not in MODEL_NAMES:
+        raise ValueError(f"name must be one of {list(MODEL_NAMES)}, got {name!r}")
+    trio = nn.ModuleDict({k: module if k == name else models[k] for k in MODEL_NAMES})
+    weights = LossWeights(**{k: float(k == name) for k in MODEL_NAMES}, td=td)
+    fit(trio, train_set, weights, steps, out, trainer_cfg, seed=seed, resume=resume)
+    return module
