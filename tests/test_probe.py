@@ -55,7 +55,7 @@ def test_probe_chunks_lay_out_executed_perturbed_and_dgac():
     rng = np.random.default_rng(0)
     executed = np.zeros((4, 20), np.float32)
     executed[:, 9] = executed[:, 19] = 1.0  # closed
-    chunks, kinds = P.probe_chunks(executed, np.ones((6, 4, 20)), 8, rng)
+    chunks, kinds = P.probe_chunks(executed, np.ones((4, 4, 20)), 8, rng)
     assert kinds == ["executed", "offset", "offset", "closure", "dgac", "dgac", "dgac", "dgac"]
     assert chunks.shape == (8, 4, 20) and np.array_equal(chunks[0], executed) and (chunks[4:] == 1).all()
     shift = np.linalg.norm(chunks[1, -1, 0:3] - executed[-1, 0:3])
@@ -64,6 +64,9 @@ def test_probe_chunks_lay_out_executed_perturbed_and_dgac():
     assert (chunks[3][:, [9, 19]] == 0).all() and np.array_equal(chunks[3][:, :9], executed[:, :9])
     _, kinds = P.probe_chunks(executed, None, 3, rng)  # no reference: perturbations only
     assert kinds == ["executed", "offset", "offset"]
+    # DGAC's own choice: every row but the executed one is a composed candidate (dgac_candidates=k-1)
+    chunks, kinds = P.probe_chunks(executed, np.ones((7, 4, 20)), 8, rng)
+    assert kinds == ["executed"] + ["dgac"] * 7 and (chunks[1:] == 1).all()
 
 
 def _check_result(res: dict, states: int, k: int):
@@ -88,6 +91,21 @@ def test_probe_bundle_end_to_end(tiny, tmp_path):
     res = json.loads(out.read_text())
     _check_result(res, 3, 4)
     assert res["settings"]["bundle"] == str(tiny / "models.pt") and res["settings"]["seed"] == 5_000_000
+    assert res["settings"]["dgac_candidates"] == 2  # the default: half
+
+
+def test_probe_of_dgacs_own_choice(tiny, tmp_path):
+    """``dgac_candidates=candidates-1``: where DGAC retrieves a reference, every candidate but the executed
+    chunk is one of DGAC's composed ones, so the probe's pairs are the choice DGAC makes."""
+    out = tmp_path / "probe.json"
+    main(["probe", f"bundle={tiny / 'models.pt'}", f"data={tiny / 'human'}", "states=2", "candidates=4",
+          "dgac_candidates=3", "per_episode=2", f"out={out}", f"hydra.run.dir={tmp_path}/hydra"])
+    res = json.loads(out.read_text())
+    _check_result(res, 2, 4)
+    assert res["settings"]["dgac_candidates"] == 3 and res["settings"]["dgac"]["n_candidates"] == 3
+    by_kind = res["candidates_by_kind"]
+    assert by_kind["executed"] == 2 and by_kind.get("dgac", 0) == 3 * res["states_with_dgac"]
+    assert by_kind.get("dgac", 0) + by_kind.get("offset", 0) + by_kind.get("closure", 0) == 6
 
 
 def test_probe_dump_keeps_what_v_scored(tiny, tmp_path):
@@ -153,6 +171,10 @@ def test_bad_probe_config(tiny, tmp_path):
         ProbeConfig(run=str(run), candidates=1).validate()
     with pytest.raises(ValueError, match="seed must be an integer >= 1000000"):
         ProbeConfig(run=str(run), seed=5).validate()
+    ProbeConfig(run=str(run), iteration=1, candidates=8, dgac_candidates=7).validate()
+    for bad in (0, 8, 2.5, True):
+        with pytest.raises(ValueError, match=r"dgac_candidates must be null .* 1\.\.candidates-1=7"):
+            ProbeConfig(run=str(run), iteration=1, candidates=8, dgac_candidates=bad).validate()
     with pytest.raises(ValueError, match="give either run=DIR"):
         ProbeConfig().validate()
     with pytest.raises(ValueError, match="bundle= needs data=DIR"):

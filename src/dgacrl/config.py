@@ -669,6 +669,9 @@ class ProbeConfig:
     reference_frame: str | None = None
     #: also write the per-state records with V's inputs here (``eval.probe.write_dump``; tools/value_ranking.py)
     dump: str | None = None
+    #: DGAC's composed candidates among the ``candidates`` (None: half; ``candidates - 1``: all but the
+    #: executed chunk, the choice DGAC itself makes)
+    dgac_candidates: int | None = None
 
     def validate(self) -> "ProbeConfig":
         import os
@@ -683,6 +686,12 @@ class ProbeConfig:
                                 "(default 5000000, disjoint from training, evaluation and the ground-truth "
                                 "tool's 3M/4M)"}.get(name, "")
                 raise ValueError(f"{name} must be an integer >= {low}, got {name}={v!r}{hint}.")
+        if self.dgac_candidates is not None and (
+                isinstance(self.dgac_candidates, bool) or not isinstance(self.dgac_candidates, int)
+                or not 1 <= self.dgac_candidates <= self.candidates - 1):
+            raise ValueError(f"dgac_candidates must be null (half of the candidates) or an integer in "
+                             f"1..candidates-1={self.candidates - 1} (the executed chunk stays), got "
+                             f"dgac_candidates={self.dgac_candidates!r}.")
         if self.reference_frame is not None:
             from dgacrl.dgac.frame import check_reference_frame
 

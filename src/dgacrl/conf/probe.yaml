@@ -7,6 +7,7 @@ data: null         # ... with its human corpus (D_succ); the scripted human play
 task: box          # bundle mode: the hand task (one without an instruction parameter)
 states: 100        # held-out states probed
 candidates: 8      # chunks per state: executed, perturbed, DGAC's composed (half, where a reference exists)
+dgac_candidates: null  # DGAC's composed ones among them (null: half; candidates-1: DGAC's own choice, all but the executed)
 per_episode: 5     # states drawn per rollout
 seed: 5000000      # first rollout seed (>= 1,000,000; disjoint from training, eval and the 3M/4M ground truth)
 out: null          # default: RUN/probe.json, or probe.json next to the bundle

@@ -231,8 +231,8 @@ def probe_chunks(executed: np.ndarray, composed: np.ndarray | None, k: int,
                  rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
     """``k`` candidate chunks ``[k, H, 20]`` of one state and their kinds (``KINDS``): the executed chunk,
     then perturbations of it (offset, offset, closure, ...), then the rows of ``composed [n, H, 20]``
-    (DGAC's candidates, at most ``k // 2``; None where no reference was retrieved)."""
-    n_dgac = 0 if composed is None else min(len(composed), k // 2)
+    (DGAC's candidates, at most ``k - 1``; None where no reference was retrieved)."""
+    n_dgac = 0 if composed is None else min(len(composed), k - 1)
     kinds = ["executed"] + [("offset", "offset", "closure")[i % 3] for i in range(k - 1 - n_dgac)] + ["dgac"] * n_dgac
     chunks = [np.asarray(executed, np.float32)]
     chunks += [perturb_chunk(executed, kind, rng) for kind in kinds[1 : k - n_dgac]]
@@ -704,6 +704,11 @@ def setup_from_bundle(bundle: str | Path, data: str | Path, task: str, seed: int
 
 
 # --- the probe -------------------------------------------------------------------------------------------
+def default_dgac_candidates(candidates: int) -> int:
+    """DGAC's composed candidates among a state's ``candidates`` when not given: half of them."""
+    return max(1, candidates // 2)
+
+
 def _probe_episodes(setup: ProbeSetup, transform: DGACTransform, episodes: range, quota: int, candidates: int,
                     per_episode: int, seed: int, log: Callable[[str], None] | None,
                     keep_states: bool = False) -> tuple[list[StateRecord], int]:
@@ -751,16 +756,23 @@ def _worker(w: int) -> tuple[list[StateRecord], int]:
 def run_probe(setup: ProbeSetup, states: int = 100, candidates: int = 8, per_episode: int = 5,
               seed: int = 5_000_000, workers: int = 1,
               log: Callable[[str], None] | None = logger.info,
-              keep_states: bool = False) -> tuple[ProbeResult, list[StateRecord]]:
+              keep_states: bool = False, dgac_candidates: int | None = None) -> tuple[ProbeResult, list[StateRecord]]:
     """Probe ``states`` states (``per_episode`` drawn per rollout, episodes on seeds ``seed``..) with
     ``candidates`` chunks each; returns the figures and the per-state records (sorted by episode, step).
+    ``dgac_candidates`` of them (default ``candidates // 2``, at most ``candidates - 1``: the executed chunk
+    stays) are DGAC's composed candidates where a reference is retrieved, the rest the executed chunk and its
+    perturbations; ``candidates - 1`` probes the choice DGAC itself makes (its pairs: ``dgac_vs_dgac``).
     ``keep_states``: the records keep V's inputs of the reached and the predicted states (``write_dump``).
     ``workers > 1`` splits the episodes over forked processes (one torch thread each; worker ``w`` takes
     episodes ``w, w + workers, ...`` and ``states / workers`` of the states)."""
     global _FORKED
     t_start = time.perf_counter()
     m = setup.models
-    cfg = replace(setup.dgac, n_candidates=max(1, candidates // 2), selection="none", seed=seed)
+    n_dgac = default_dgac_candidates(candidates) if dgac_candidates is None else dgac_candidates
+    if not 1 <= n_dgac <= candidates - 1:
+        raise ValueError(f"dgac_candidates must be in 1..candidates-1={candidates - 1} (the executed chunk stays "
+                         f"first), got {dgac_candidates=}")
+    cfg = replace(setup.dgac, n_candidates=n_dgac, selection="none", seed=seed)
     transform = DGACTransform(m["policy"], m["dynamics"], m["value"], cfg).set_reference(setup.bank)
     max_episodes = 4 * math.ceil(states / per_episode) + 10
     if workers <= 1:
@@ -777,7 +789,8 @@ def run_probe(setup: ProbeSetup, states: int = 100, candidates: int = 8, per_epi
             _FORKED = None
         records = sorted((r for part, _ in parts for r in part), key=lambda r: (r.seed, r.step))
         episodes = sum(n for _, n in parts)
-    settings = {**setup.source, "states": states, "candidates": candidates, "per_episode": per_episode,
+    settings = {**setup.source, "states": states, "candidates": candidates, "dgac_candidates": n_dgac,
+                "per_episode": per_episode,
                 "seed": seed, "workers": workers, "episodes": episodes, "task": setup.task,
                 "embodiment": setup.embodiment, "dgac": asdict(cfg), "threads": torch.get_num_threads()}
     return summarize(records, settings, time.perf_counter() - t_start), records
@@ -867,7 +880,7 @@ def run_probe_command(cfg) -> ProbeResult:
         setup.dgac = replace(setup.dgac, reference_frame=cfg.reference_frame)
     try:
         result, records = run_probe(setup, cfg.states, cfg.candidates, cfg.per_episode, cfg.seed, cfg.workers,
-                                    keep_states=cfg.dump is not None)
+                                    keep_states=cfg.dump is not None, dgac_candidates=cfg.dgac_candidates)
     finally:
         setup.env.close()
     path = write_result(result, cfg.out or default_out)
