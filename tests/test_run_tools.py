@@ -180,6 +180,20 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert d["own_to_expert_all_cm"] >= 0
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")
+    # tools/candidate_reach.py: how near DGAC's candidates and its retrieved references come to the expert's chunk
+    import tools.candidate_reach as reach
+
+    assert reach.main([str(out), "--iteration", "1", "--candidates", "3", "--frames", "failed,object", "--w",
+                       "0.1:1", "--top-k", "2,all", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["failed_states"] >= 1 and res["bank"] >= 1 and res["retrieval_frame"] == "object"
+    assert [r["source"].split(",")[1].strip() for r in res["candidates"]] == ["reference_frame=failed",
+                                                                              "reference_frame=object"]
+    for r in res["candidates"]:  # the nearest of N is no farther than their mean, or than the one V picks
+        assert 0 <= r["nearest_cm"] <= r["mean_cm"] + 1e-4 and r["nearest_cm"] <= r["selected_cm"] + 1e-4
+    by_source = {r["source"].split(":")[0]: r for r in res["retrieval"]}
+    assert len(by_source) == 3 and "oracle" in by_source  # top-2, similarity alone, the oracle
+    assert all(by_source["oracle"]["mean_cm"] <= r["mean_cm"] + 1e-4 for r in res["retrieval"])  # the nearest
     # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
     store_files = sorted(p.name for p in (out / "store").rglob("*"))
     assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",
@@ -272,3 +286,40 @@ def test_analysis_tools_read_the_runs_recorded_settings(tmp_path):
     (tmp_path / "stages.json").write_text(json.dumps({"config": config, "done": {}}))
     old, _, source = probe_settings(tmp_path)
     assert old.dgac.delta_s == ImproveConfig().dgac.delta_s and "defaults" in source and old.profile.demos == 15
+
+
+def test_dgac_value_adapted_swaps_in_the_bc_stages_v(pretrained, tmp_path):
+    """``dgac.value``: DGAC runs with the iteration's V (``finetuned``, its cross-fitted folds kept) or with the
+    robot-adapted V of the run's BC stage (``adapted``, no cross-fitting); policy and f stay the iteration's."""
+    import shutil
+
+    import torch
+
+    from dgacrl.config import ImproveConfig
+    from dgacrl.improve.iteration import dgac_inputs
+    from dgacrl.train.bundle import load_bundle
+
+    run = tmp_path / "run"
+    models = load_bundle(pretrained)[0]
+    with torch.no_grad():
+        for p in models["value"].parameters():
+            p.add_(1.0)  # "fine-tuned": differs from the BC stage's V
+    cfg = ImproveConfig(out=str(run))
+    crossfit = object()
+    assert dgac_inputs(cfg, models, crossfit) == (models, crossfit)
+    cfg.dgac.value = "adapted"
+    with pytest.raises(FileNotFoundError, match="dgac.value=adapted needs the BC stage's bundle"):
+        dgac_inputs(cfg, models, crossfit)
+    (run / "bc").mkdir(parents=True)
+    shutil.copy(pretrained, run / "bc" / "models.pt")
+    got, folds = dgac_inputs(cfg, models, crossfit)
+    assert folds is None and got["policy"] is models["policy"] and got["dynamics"] is models["dynamics"]
+    bc_value = load_bundle(pretrained)[0]["value"].state_dict()
+    assert all(torch.equal(v, bc_value[k]) for k, v in got["value"].state_dict().items())
+    assert not torch.equal(next(models["value"].parameters()), next(got["value"].parameters()))
+    moved = tmp_path / "moved"
+    shutil.move(run, moved)  # a moved run: the tools pass its directory
+    assert dgac_inputs(cfg, models, None, moved)[1] is None
+    cfg.dgac.value = "start"
+    with pytest.raises(ValueError, match="unknown dgac.value='start'"):
+        cfg.validate()

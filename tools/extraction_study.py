@@ -93,7 +93,8 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
 
 def main(argv=None) -> int:
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
-    from dgacrl.improve.iteration import crossfit_values, extraction_labels, failed_frames, repair_failed_states
+    from dgacrl.improve.iteration import (crossfit_values, dgac_inputs, extraction_labels, failed_frames,
+                                          repair_failed_states)
     from dgacrl.eval.probe import load_iteration
     from dgacrl.improve.loop import read_run, start_bundle
     from dgacrl.improve.methods import extraction_steps, get_method
@@ -220,8 +221,9 @@ def main(argv=None) -> int:
         cfg.validate()
         print(f"redoing DGAC ({args.repair_method}): {', '.join([f'dgac.scorer={dgac.scorer}'] + args.set)}",
               flush=True)
-        relabels, repair_stats = repair_failed_states(cfg, get_method(args.repair_method), models, all_set, None, info,
-                                                      guidance_start, crossfit)
+        dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit, run)  # the V of dgac.value
+        relabels, repair_stats = repair_failed_states(cfg, get_method(args.repair_method), dgac_models, all_set, None,
+                                                      info, guidance_start, dgac_crossfit)
         print(f"DGAC: {repair_stats}", flush=True)
     def expert_at(states, **kwargs):  # improve/oracle.expert_corrections in a fresh env of the run
         env = run_env(cfg, info)

@@ -369,6 +369,18 @@ class ProfileSchema:
             raise ValueError(f"profile.demo_noise must be >= 0, got {self.demo_noise}.")
 
 
+#: ``dgac.value``: which value model DGAC uses (DGACSchema.value)
+DGAC_VALUES = ("finetuned", "adapted")
+
+
+def check_dgac_value(name: str) -> str:
+    """``name`` if it is one of ``DGAC_VALUES``, else ``ValueError`` listing them."""
+    if name not in DGAC_VALUES:
+        raise ValueError(f"unknown dgac.value={name!r}; choose one of {list(DGAC_VALUES)} (finetuned: the "
+                         "iteration's V, the paper's; adapted: the robot-adapted V of the BC stage).")
+    return name
+
+
 @dataclass
 class DGACSchema:
     """DGAC's settings of ``dgacrl improve`` (``dgac.*``) and the defaults of ``dgac.DGACConfig`` (defined here
@@ -400,6 +412,11 @@ class DGACSchema:
     #: scorer=rollout: at most this many states scored per iteration (a uniform subsample, the others keep
     #: their action); None: all; ignored by the other scorers
     rollout_states: int | None = None
+    #: the V DGAC gates, retrieves and scores with (improve/iteration.dgac_inputs): "finetuned" (the iteration's,
+    #: fine-tuned ``finetune_steps`` on its episodes, cross-fitted with value_folds > 1: the paper's) |
+    #: "adapted" (the robot-adapted V of the BC stage, ``bc/models.pt``, which has seen none of the rollouts;
+    #: not in the paper, docs/deviations.md). The advantage labels keep the iteration's V either way.
+    value: str = "finetuned"
 
     def validate(self) -> None:
         from dgacrl.dgac.frame import check_reference_frame
@@ -408,6 +425,7 @@ class DGACSchema:
         from dgacrl.dgac.candidates import check_wrist_pose
 
         check_scorer(self.scorer)
+        check_dgac_value(self.value)
         check_reference_frame(self.reference_frame)
         check_wrist_pose(self.wrist_pose)
         for name in ("n_candidates", "top_k", "batch_size", "policy_steps", "dynamics_steps"):

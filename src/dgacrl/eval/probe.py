@@ -665,8 +665,11 @@ def setup_from_loop(cfg, models: dict, info: dict, succ: list, guidance: float, 
 
 def setup_from_run(run: str | Path, iteration: int, seed: int) -> ProbeSetup:
     """Iteration ``iteration`` of a finished (or past that iteration's fine-tuning) ``dgacrl improve`` run."""
+    from dgacrl.improve.iteration import dgac_inputs
+
     cfg, _, where = run_settings(run)
     cfg, models, info, guidance, succ, _ = load_iteration(Path(run), iteration, cfg)
+    models = dgac_inputs(cfg, models, None, run)[0]  # the V DGAC used (dgac.value)
     return setup_from_loop(cfg, models, info, succ, guidance, seed,
                            {"run": str(run), "iteration": iteration, "settings_from": where})
 

@@ -220,6 +220,21 @@ def extraction_labels(cfg, method: Method, models, all_set: EpisodeWindows, rela
                                    cfg.cfgrl.bin_steps, method.extraction, (cfg.awr.beta, cfg.awr.max_weight), subgoal)
 
 
+def dgac_inputs(cfg, models: dict, crossfit: CrossFitValue | None,
+                run: str | os.PathLike | None = None) -> tuple[dict, CrossFitValue | None]:
+    """The models and the cross-fitted V that DGAC runs with (``dgac.value``): the iteration's own
+    (``"finetuned"``), or its policy and f with the robot-adapted V of the run's BC stage (``"adapted"``:
+    ``run/bc/models.pt``, ``run`` default ``cfg.out``), which has seen none of the rollouts and so needs no
+    cross-fitting. The advantage labels keep the iteration's V either way."""
+    if cfg.dgac.value == "finetuned":
+        return models, crossfit
+    adapted = Path(cfg.out if run is None else run) / "bc" / "models.pt"
+    if not adapted.is_file():
+        raise FileNotFoundError(f"dgac.value={cfg.dgac.value} needs the BC stage's bundle {adapted} (the robot-adapted "
+                                "V); it is missing: the run's BC stage has not finished, or its directory moved.")
+    return {**models, "value": load_bundle(adapted)[0]["value"].eval()}, None
+
+
 def crossfit_values(cfg, current: Path, models, all_set: EpisodeWindows, out: Path) -> CrossFitValue:
     """The iteration's cross-fitted V (``cfg.value_folds`` folds): each V_k starts from the V of ``current`` (before
     this iteration's fine-tuning) and is fine-tuned ``finetune_steps`` without fold k; kept in ``out/crossfit.pt``
@@ -285,8 +300,10 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
         relabels, dgac_stats = ({"index": torch.zeros(0, dtype=torch.long), "repaired": torch.zeros(0, dtype=torch.bool)},
                                 None)
         if method.repair is not None:
-            log(f"iter{k}: DGAC ({method.repair}) on failed states")
-            relabels, dgac_stats = repair_failed_states(cfg, method, models, all_set, store, info, guidance, crossfit)
+            log(f"iter{k}: DGAC ({method.repair}, dgac.value={cfg.dgac.value}) on failed states")
+            dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit)
+            relabels, dgac_stats = repair_failed_states(cfg, method, dgac_models, all_set, store, info, guidance,
+                                                        dgac_crossfit)
             log(f"iter{k}: DGAC {dgac_stats}")
         labels = (extraction_labels(cfg, method, models, all_set, relabels, crossfit).to_dict()
                   if method.uses_values else {})
@@ -304,7 +321,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
     probe = None
     if method.repair is not None and cfg.profile.probe_states > 0:
         log(f"iter{k}: counterfactual probe on {cfg.profile.probe_states} held-out states")
-        probe = iteration_probe(cfg, models, info, store, out, guidance)
+        probe = iteration_probe(cfg, dgac_inputs(cfg, models, None)[0], info, store, out, guidance)
 
     N = len(all_set)
     chunk = relabeled = None
