@@ -187,8 +187,9 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                        "0.1:1", "--top-k", "2,all", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
     assert res["failed_states"] >= 1 and res["bank"] >= 1 and res["retrieval_frame"] == "object"
-    assert [r["source"].split(",")[1].strip() for r in res["candidates"]] == ["reference_frame=failed",
-                                                                              "reference_frame=object"]
+    assert [r["source"].split(",")[1].strip() for r in res["candidates"][:2]] == ["reference_frame=failed",
+                                                                                  "reference_frame=object"]
+    assert [r["source"].split(": ")[-1] for r in res["candidates"][2:]] == ["moved chunk", "policy under it"]
     for r in res["candidates"]:  # the nearest of N is no farther than their mean, or than the one V picks
         assert 0 <= r["nearest_cm"] <= r["mean_cm"] + 1e-4 and r["nearest_cm"] <= r["selected_cm"] + 1e-4
     by_source = {r["source"].split(":")[0]: r for r in res["retrieval"]}

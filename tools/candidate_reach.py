@@ -9,7 +9,8 @@ of hand 0's commanded positions (cm). Two tables:
 1. **DGAC's candidates** (Eq. comp_fm, the run's DGAC settings with the gate open, ``--candidates`` per state, per
    ``--frames`` reference frame and ``--w`` range of the composition weight): the mean over the N candidates, the
    nearest of the N (what a perfect scorer could pick), and the one V(f(o, a)) picks; beside the failing chunk's
-   own distance.
+   own distance. Also a candidate set with one reference per candidate (the N most similar successful frames,
+   similarity alone): their moved chunks, and the policy's chunks under their contexts.
 2. **Retrieval** (Eq. retrieval): for each way of choosing the reference — the paper's value top-k then the most
    similar, for each ``--top-k``; ``all``: similarity alone; ``oracle``: the bank frame whose moved chunk is nearest
    the expert's — the reference's own chunk moved into the failed state's frame (V2's correction) and the policy's
@@ -79,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     from dgacrl.config import parse_assignments
     from dgacrl.data.windows import EpisodeWindows
     from dgacrl.dgac import DGACConfig, DGACTransform
+    from dgacrl.dgac import candidates as C
     from dgacrl.dgac import frame as F
     from dgacrl.dgac import retrieval as R
     from dgacrl.eval.probe import load_iteration
@@ -167,6 +169,29 @@ def main(argv: list[str] | None = None) -> int:
         moved = moved_chunks(frame, td[i : i + 1].expand(M), refs)
         oracle[i] = chunk_distance(moved, expert[i : i + 1].expand(M, -1, -1)).argmin()
     choices["oracle: the frame nearest the expert's chunk"] = oracle
+    # one reference per candidate: the N most similar successful frames (similarity alone), each giving its moved
+    # chunk (V2) and the policy's chunk under its context (w = 1); V(f(o, a)) picks among the N as DGAC would
+    top = similarity.score(q_feat, b_feat.unsqueeze(0).expand(B, M)).topk(min(args.candidates, M), dim=1).indices
+    f = models["dynamics"].eval()
+    for kind in ("moved chunk", "policy under it"):
+        chunks = torch.stack([
+            moved_chunks(frame, td, refs[top[:, j]]) if kind == "moved chunk" else
+            policy_under(policy, F.translate_window(refs[top[:, j]], F.frame_delta(frame, td, refs[top[:, j]])),
+                         d.policy_steps, seed=j) for j in range(top.shape[1])], 1)  # [B, N, H, 20]
+        n = chunks.shape[1]
+        noise = C.draw_noise(torch.Generator().manual_seed(cfg.seed), B, n, tuple(chunks.shape[2:]), (f.Lz, f.D),
+                             (f.Lp, f.Hp))
+        with torch.no_grad():
+            values = torch.cat([C.score_candidates(f, value, td[rows], chunks[rows], noise.eps_z[rows],
+                                                   noise.eps_p[rows], d.dynamics_steps, d.wrist_pose)
+                                for rows in torch.arange(B).split(d.batch_size)])
+        dist = chunk_distance(chunks.flatten(0, 1), expert.repeat_interleave(n, 0)).view(B, n)
+        nearest = dist.min(1).values
+        picked = dist.gather(1, values.argmax(1, keepdim=True)).squeeze(1)
+        candidates.append(Reach(f"one reference per candidate, the {n} most similar ({frame} frame): {kind}",
+                                100 * float(dist.mean()), 100 * float(nearest.mean()), 100 * float(picked.mean()),
+                                float((nearest < 0.03).float().mean())))
+
     retrieval: list[Reach] = []
     for name, j in choices.items():
         ok = j >= 0
