@@ -51,6 +51,23 @@ def test_pair_accuracy_counts_pairs_with_different_outcomes():
     assert math.isnan(P.spearman([1, 1, 1], [1, 2, 3]))
 
 
+def test_selection_figures_of_dgacs_max_pick():
+    """Over states with >= 2 DGAC candidates: the success of the one V(f) ranks first, of a random one, of a
+    perfect pick, and how much the max over N adds to V(f)'s optimism over the really reached value."""
+    kinds = [["executed", "dgac", "dgac", "dgac"], ["executed", "dgac", "dgac", "dgac"], ["executed", "offset", "dgac", "offset"]]
+    v_f = np.array([[9.0, 0.9, 0.1, 0.2], [0.0, 0.1, 0.5, 0.3], [0.0, 0.0, 1.0, 0.0]])
+    v_real = np.array([[0.0, 0.5, 0.1, 0.2], [0.0, 0.1, 0.1, 0.1], [0.0, 0.0, 0.0, 0.0]])
+    success = np.array([[0, 1, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0]], bool)
+    s = P.selection_figures(v_f, v_real, success, kinds)
+    assert s.states == 2  # the third state has one DGAC candidate
+    assert s.success_selected == pytest.approx(0.5)  # state 0 picks its winner (0.9), state 1 a loser (0.5)
+    assert s.success_mean == pytest.approx((1 / 3 + 1 / 3) / 2) and s.success_best == pytest.approx(1.0)
+    assert s.optimism_selected == pytest.approx((0.4 + 0.4) / 2)
+    assert s.optimism_mean == pytest.approx(((0.4 + 0 + 0) / 3 + (0 + 0.4 + 0.2) / 3) / 2)
+    assert s.max_over_n_bias == pytest.approx(s.optimism_selected - s.optimism_mean)
+    assert math.isnan(P.selection_figures(v_f[2:], v_real[2:], success[2:], kinds[2:]).success_selected)
+
+
 def test_probe_chunks_lay_out_executed_perturbed_and_dgac():
     rng = np.random.default_rng(0)
     executed = np.zeros((4, 20), np.float32)
@@ -103,6 +120,10 @@ def test_probe_of_dgacs_own_choice(tiny, tmp_path):
     res = json.loads(out.read_text())
     _check_result(res, 2, 4)
     assert res["settings"]["dgac_candidates"] == 3 and res["settings"]["dgac"]["n_candidates"] == 3
+    sel = res["selection"]
+    assert sel["states"] == res["states_with_dgac"]
+    if sel["states"]:
+        assert sel["success_mean"] <= sel["success_best"] and sel["success_selected"] <= sel["success_best"]
     by_kind = res["candidates_by_kind"]
     assert by_kind["executed"] == 2 and by_kind.get("dgac", 0) == 3 * res["states_with_dgac"]
     assert by_kind.get("dgac", 0) + by_kind.get("offset", 0) + by_kind.get("closure", 0) == 6

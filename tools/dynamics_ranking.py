@@ -41,7 +41,7 @@ from dgacrl import keys
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac import candidates as C
-from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_accuracy, pair_classes
+from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_accuracy
 from dgacrl.eval.ranking import Outcomes, fit_feature_mlp, pair_figures, score
 from dgacrl.geometry import CLOSURE
 from dgacrl.world_state import TOKEN_ARTICULATION, is_effector
@@ -157,8 +157,7 @@ def main(argv=None) -> int:
     if "current" not in records[0] or "chunks" not in records[0]:
         raise SystemExit(f"{args.dump} has no current states / chunks: re-run dgacrl probe ... dump=FILE with this "
                          "version.")
-    outcomes = Outcomes(np.stack([r["success"].numpy() for r in records]).astype(bool),
-                        pair_classes([r["kinds"] for r in records]))
+    outcomes = Outcomes.of(records)
     run = Path(args.run)
     cfg, models, info, _, succ, fail = load_iteration(run, args.iteration)
     episodes = succ + fail

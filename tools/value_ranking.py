@@ -48,7 +48,7 @@ from dgacrl.config import parse_assignments
 from dgacrl.data.episode import list_episodes, load_episode
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.dgac.candidates import predicted_wrist, reached_command
-from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration, pair_classes
+from dgacrl.eval.probe import PAIR_CLASSES, load_dump, load_iteration
 from dgacrl.eval.ranking import Outcomes, figures, fit_feature_mlp, score
 from dgacrl.world_state import effector_hands, effector_point_count, effector_points, effector_tokens, is_effector
 from dgacrl.train.bundle import load_bundle
@@ -161,8 +161,7 @@ def main(argv=None) -> int:
 
     dump = load_dump(args.dump)
     records = dump["records"]
-    outcomes = Outcomes(np.stack([r["success"].numpy() for r in records]).astype(bool),
-                        pair_classes([r["kinds"] for r in records]))
+    outcomes = Outcomes.of(records)
     rows = [("dump (the probe's V)", figures(np.stack([r["v_of_real"].numpy() for r in records]),
                                               np.stack([r["v_of_f"].numpy() for r in records]), outcomes))]
 
@@ -210,10 +209,12 @@ def main(argv=None) -> int:
     counts = rows[0][1]  # "pairs_CLASS": the same for every row (the dump's outcomes)
     print("| value model | pair V(real) | pair V(f) | " + " | ".join(f"V(f), {c} ({counts[f'pairs_{c}']})"
                                                                      for c in PAIR_CLASSES)
-          + " | AUC V(real) |\n|---|---|---|" + "---|" * len(PAIR_CLASSES) + "---|")
+          + " | AUC V(real) | DGAC's pick by V(f): success / random / perfect |\n|---|---|---|"
+          + "---|" * len(PAIR_CLASSES) + "---|---|")
     for name, fig in rows:
         print(f"| {name} | {100 * fig['pair_v_real']:.1f}% | {100 * fig['pair_v_f']:.1f}% | "
-              + " | ".join(f"{100 * fig[f'pair_v_f_{c}']:.1f}%" for c in PAIR_CLASSES) + f" | {fig['auc_v_real']:.3f} |")
+              + " | ".join(f"{100 * fig[f'pair_v_f_{c}']:.1f}%" for c in PAIR_CLASSES) + f" | {fig['auc_v_real']:.3f} | "
+              f"{100 * fig['picked_success']:.1f}% / {100 * fig['random_success']:.1f}% / {100 * fig['best_success']:.1f}% |")
     return 0
 
 

@@ -458,6 +458,8 @@ class ProbeResult:
     v_real_correlation_within_state: float  # mean Pearson of V(f) and V(real) over a state's candidates
     #: ``pairs``, ``v_of_f``, ``v_of_real`` per class of pair (``pair_classes``: closure flips, DGAC vs DGAC, other)
     pair_accuracy_by_class: dict[str, dict] = field(default_factory=dict)
+    #: DGAC's max-selection among its candidates (``SelectionFigures``): success picked vs a random pick, optimism
+    selection: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     seconds: float = float("nan")
 
@@ -482,6 +484,12 @@ class ProbeResult:
             lines.append(f"{g} displacement Spearman: within state {s['within_state']:.2f} "
                          f"({s['within_state_states']} states), pooled {s['pooled']:.2f}")
         lines.append("success by kind: " + ", ".join(f"{k} {v:.0%}" for k, v in self.success_rate.items()))
+        s = self.selection
+        if s and s["states"]:
+            lines.append(f"DGAC's max-selection ({s['states']} states): success {s['success_selected']:.0%} picked vs "
+                         f"{s['success_mean']:.0%} a random candidate, {s['success_best']:.0%} a perfect pick; "
+                         f"V(f) - V(real) {s['optimism_selected']:+.3f} "
+                         f"picked vs {s['optimism_mean']:+.3f} on average (max-over-N bias {s['max_over_n_bias']:+.3f})")
         return lines
 
 
@@ -507,6 +515,39 @@ def _spearman(records: list[StateRecord], group: str) -> SpearmanFigures:
     pooled = spearman(np.concatenate([r.disp_pred[group] for r in recs]) if recs else [],
                       np.concatenate([r.disp_true[group] for r in recs]) if recs else [])
     return SpearmanFigures(_nanmean(within), len(within), pooled)
+
+
+@dataclass
+class SelectionFigures:
+    """DGAC's max-selection among its composed candidates (states with >= 2 of them): what it picks, and how
+    optimistic its predicted value is. Values are V's (same scale as V(o_t)); success after the continuation."""
+
+    states: int
+    success_selected: float  # success of the candidate V(f(o, a)) ranks first
+    success_mean: float  # mean success of the state's DGAC candidates (a random pick, V3)
+    success_best: float  # a state has a DGAC candidate that succeeds (a perfect pick)
+    optimism_selected: float  # V(f(o, a*)) - V(real reached by a*): predicted minus really reached, selected
+    optimism_mean: float  # the same averaged over all DGAC candidates
+    max_over_n_bias: float  # optimism_selected - optimism_mean: what taking the max over N adds
+
+
+def selection_figures(v_f: np.ndarray, v_real: np.ndarray, success: np.ndarray,
+                      kinds: list[list[str]]) -> SelectionFigures:
+    """``v_f, v_real, success [S, K]`` and ``kinds [S][K]`` -> ``SelectionFigures`` over the states with at
+    least two ``dgac`` candidates (NaN figures where there are none)."""
+    sel, mean, best_any, opt_sel, opt_mean = [], [], [], [], []
+    for s, ks in enumerate(kinds):
+        rows = np.array([i for i, kind in enumerate(ks) if kind == "dgac"], int)
+        if len(rows) < 2:
+            continue
+        best = rows[int(np.argmax(v_f[s, rows]))]
+        sel.append(float(success[s, best]))
+        mean.append(float(success[s, rows].mean()))
+        best_any.append(float(success[s, rows].max()))
+        opt_sel.append(float(v_f[s, best] - v_real[s, best]))
+        opt_mean.append(float((v_f[s, rows] - v_real[s, rows]).mean()))
+    m = _nanmean
+    return SelectionFigures(len(sel), m(sel), m(mean), m(best_any), m(opt_sel), m(opt_mean), m(opt_sel) - m(opt_mean))
 
 
 def summarize(records: list[StateRecord], settings: dict | None = None, seconds: float = float("nan")) -> ProbeResult:
@@ -537,7 +578,9 @@ def summarize(records: list[StateRecord], settings: dict | None = None, seconds:
         states_with_dgac=sum("dgac" in r.kinds for r in records),
         recoverable_states=sum(r.recoverable for r in records),
         replay_exact=sum(r.replay_exact for r in records),
-        v_real_correlation_within_state=_nanmean(corr), pair_accuracy_by_class=by_class, settings=dict(settings or {}), seconds=seconds)
+        v_real_correlation_within_state=_nanmean(corr), pair_accuracy_by_class=by_class,
+        selection=asdict(selection_figures(v_f, v_real, success, [r.kinds for r in records])),
+        settings=dict(settings or {}), seconds=seconds)
 
 
 # --- what to probe: models, reference bank, env and the continuing policy -----------------------------

@@ -14,7 +14,7 @@ from torch import nn
 
 from dgacrl import keys
 from dgacrl.data.windows import EpisodeWindows
-from dgacrl.eval.probe import pair_accuracy
+from dgacrl.eval.probe import pair_accuracy, pair_classes, selection_figures
 from dgacrl.models.dynamics import object_anchors
 
 
@@ -41,11 +41,18 @@ def score(value: nn.Module, records: list[dict], which: str) -> np.ndarray:
 
 
 class Outcomes(NamedTuple):
-    """The dump's outcomes: ``success [S, K]`` after the policy continues, and the pair classes of its
-    candidates (``eval.probe.pair_classes``)."""
+    """The dump's outcomes: ``success [S, K]`` after the policy continues, the pair classes of its
+    candidates (``eval.probe.pair_classes``) and their kinds ``[S][K]``."""
 
     success: np.ndarray
     classes: dict[str, np.ndarray]
+    kinds: list[list[str]]
+
+    @classmethod
+    def of(cls, records: list[dict]) -> Outcomes:
+        """From a probe dump's records (``eval.probe.load_dump``)."""
+        kinds = [list(r["kinds"]) for r in records]
+        return cls(np.stack([r["success"].numpy() for r in records]).astype(bool), pair_classes(kinds), kinds)
 
 
 def pair_figures(score: np.ndarray, outcomes: Outcomes, name: str) -> dict:
@@ -61,10 +68,13 @@ def pair_figures(score: np.ndarray, outcomes: Outcomes, name: str) -> dict:
 
 def figures(v_real: np.ndarray, v_f: np.ndarray, outcomes: Outcomes) -> dict:
     """Pair accuracies of ``v_real`` (all pairs) and of ``v_f`` ``[S, K]`` (``pair_figures``: all pairs and per
-    class), the pair counts, and the AUC of ``v_real``."""
+    class), the pair counts, the AUC of ``v_real``, and the success of the DGAC candidate ``v_f`` ranks first
+    against a random one of them (``eval.probe.selection_figures``)."""
     real = pair_accuracy(v_real, outcomes.success)
+    sel = selection_figures(v_f, v_real, outcomes.success, outcomes.kinds)
     return {**pair_figures(v_f, outcomes, "v_f"), "pairs": real.pairs, "pair_v_real": real.accuracy,
-            "auc_v_real": auc(v_real.ravel(), outcomes.success.ravel())}
+            "auc_v_real": auc(v_real.ravel(), outcomes.success.ravel()),
+            "picked_success": sel.success_selected, "random_success": sel.success_mean, "best_success": sel.success_best}
 
 
 def hand_relative_features(tokens, points, wrist, g: int = 4):
