@@ -169,6 +169,38 @@ def test_reference_copies_the_retrieved_chunk(models, data):
                                F.translate_window(ref.select(keys.ACTION_CHUNK), delta)[keys.ACTION_CHUNK])
 
 
+def test_references_candidate_source_moves_the_most_similar_chunks(models, data):
+    """``candidate_source="references"``: candidate j of a state is the chunk of its j-th most similar bank frame
+    (similarity alone), moved into the reference frame; V(f) then picks among them as among composed ones."""
+    succ, fail = data
+    t = make(models, succ, candidate_source="references", reference_frame="failed", **OPEN)
+    chunks, values, _ = t.candidates(fail, torch.zeros(len(fail), dtype=torch.long))
+    assert chunks.shape == (len(fail), 6, *fail[keys.ACTION_CHUNK].shape[1:]) and values.shape == (len(fail), 6)
+    sim = t.similarity.score(t.similarity.features(fail, t.value),
+                             t.similarity.features(succ, t.value).unsqueeze(0).expand(len(fail), len(succ)))
+    top = sim.topk(6, dim=1).indices
+    for j in (0, 5):
+        ref = succ[top[:, j]]
+        delta = fail[keys.WRIST][:, :3] - ref[keys.WRIST][:, :3]
+        torch.testing.assert_close(chunks[:, j], F.translate_window(ref.select(keys.ACTION_CHUNK), delta)[keys.ACTION_CHUNK])
+    out = t(fail.clone())  # the selection picks the highest V(f) among them
+    assert out[keys.REPAIRED].all() and torch.isfinite(out[keys.PRED_VALUE]).all()
+    few = make(models, succ[:3], candidate_source="references", reference_frame="failed", **OPEN)  # bank < N: repeated
+    got = few.candidates(fail[:2], torch.zeros(2, dtype=torch.long))[0]
+    assert got.shape[1] == 6 and torch.equal(got[:, 0], got[:, 3])
+    with pytest.raises(ValueError, match="unknown DGAC candidate_source 'mixed'"):
+        DGACConfig(candidate_source="mixed")
+
+
+def test_config_from_schema_carries_every_shared_setting():
+    from dgacrl.config import DGACSchema
+
+    s = DGACSchema(n_candidates=5, wrist_pose="command", candidate_source="references", reference_frame="object")
+    c = DGACConfig.from_schema(s, seed=3)
+    assert (c.n_candidates, c.wrist_pose, c.candidate_source, c.reference_frame, c.seed) == (
+        5, "command", "references", "object", 3)
+
+
 # --- candidate generation (Eq. comp_fm) -----------------------------------------------------------------
 def test_composition_weights_lie_in_the_paper_range():
     noise = C.draw_noise(torch.Generator().manual_seed(0), 50, 16, (5, 20), (3, 5), (8, 4))

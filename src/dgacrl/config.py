@@ -417,6 +417,11 @@ class DGACSchema:
     #: "adapted" (the robot-adapted V of the BC stage, ``bc/models.pt``, which has seen none of the rollouts;
     #: not in the paper, docs/deviations.md). The advantage labels keep the iteration's V either way.
     value: str = "finetuned"
+    #: where DGAC's N candidates come from (DGACConfig.candidate_source): "composed" (Eq. comp_fm: the policy's
+    #: field composed with one retrieved reference's, w_n ~ U(0.1, 1); the paper's) | "references" (the chunks
+    #: of the N successful frames most similar to the failed state, each moved into its reference_frame; not in
+    #: the paper, an analysis option: docs/results.md, "the reach of DGAC's candidates")
+    candidate_source: str = "composed"
 
     def validate(self) -> None:
         from dgacrl.dgac.frame import check_reference_frame
@@ -426,6 +431,9 @@ class DGACSchema:
 
         check_scorer(self.scorer)
         check_dgac_value(self.value)
+        from dgacrl.dgac.transform import check_candidate_source
+
+        check_candidate_source(self.candidate_source)
         check_reference_frame(self.reference_frame)
         check_wrist_pose(self.wrist_pose)
         for name in ("n_candidates", "top_k", "batch_size", "policy_steps", "dynamics_steps"):

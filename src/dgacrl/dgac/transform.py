@@ -20,7 +20,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -51,6 +51,19 @@ Scorer = Callable[[TensorDictBase, Tensor], Tensor]
 def _int(name: str, value: object, low: int, hint: str) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ValueError(f"DGACConfig.{name} must be an integer >= {low}, got {name}={value!r}; {hint}")
+
+
+#: ``DGACConfig.candidate_source``: "composed" (Eq. comp_fm, the paper's) | "references" (the moved chunks of the
+#: N most similar successful frames)
+CANDIDATE_SOURCES = ("composed", "references")
+
+
+def check_candidate_source(name: str) -> str:
+    """``name`` if it is one of ``CANDIDATE_SOURCES``, else ``ValueError`` listing them."""
+    if name not in CANDIDATE_SOURCES:
+        raise ValueError(f"unknown DGAC candidate_source {name!r}; valid: {list(CANDIDATE_SOURCES)} (composed: Eq. "
+                         "comp_fm, the paper's; references: the moved chunks of the N most similar successes)")
+    return name
 
 
 @dataclass(frozen=True)
@@ -90,6 +103,13 @@ class DGACConfig:
     seed: int = 0
     reference_frame: str = _S.reference_frame
     wrist_pose: str = _S.wrist_pose
+    candidate_source: str = _S.candidate_source
+
+    @classmethod
+    def from_schema(cls, schema, **overrides) -> DGACConfig:
+        """From a ``config.DGACSchema`` (a run's ``dgac.*``): every field the two share, then ``overrides``."""
+        shared = {f.name for f in fields(cls)} & {f.name for f in fields(schema)}
+        return cls(**{**{n: getattr(schema, n) for n in shared}, **overrides})
 
     def __post_init__(self) -> None:
         _int("n_candidates", self.n_candidates, 1, "it is N, the candidates per failed state (paper 16)")
@@ -109,6 +129,7 @@ class DGACConfig:
             raise ValueError(f"DGACConfig needs 0 <= w_low <= w_high (paper w_n ~ U(0.1, 1)), got "
                              f"{self.w_low=} and {self.w_high=}.")
         check_selection(self.selection)
+        check_candidate_source(self.candidate_source)
         F.check_reference_frame(self.reference_frame)
         C.check_wrist_pose(self.wrist_pose)
         R.make_similarity(self.similarity, sigma_s=self.sigma_s)  # unknown name / bad sigma_s raise here
@@ -218,12 +239,14 @@ class DGACTransform(Transform):
     def set_reference(self, succ_windows: TensorDictBase) -> DGACTransform:
         """Set ``D_succ`` (windows ``[M]``): precompute ``V(o')``, the similarity features and the reference
         contexts ``h~`` once (``reference_frame="failed"``: keep the encoder's keys instead, ``h~`` is encoded per
-        failed state); call again after the models change. An empty bank raises ``ValueError``."""
+        failed state; V2 and ``candidate_source="references"`` also keep the chunks); call again after the models
+        change. An empty bank raises ``ValueError``."""
         if succ_windows is None or succ_windows.batch_size[0] == 0:
             raise ValueError(EMPTY_BANK)
         with _eval(self.policy, self.value), self._autocast():
             bank = build_reference_bank(self.policy, self.value, self.similarity, succ_windows, self.cfg.indicator,
-                                        keep_actions=self.mode == "reference",
+                                        keep_actions=self.mode == "reference"
+                                        or self.cfg.candidate_source == "references",
                                         keep_windows=self.cfg.reference_frame != "absolute")
         self._bank = bank
         return self
@@ -331,6 +354,8 @@ class DGACTransform(Transform):
             with self._autocast():
                 if self.mode == "reference":  # V2: the reference's own chunk is the only candidate
                     chunks = self.reference_chunk(td, ref)[:, None]
+                elif cfg.candidate_source == "references":  # one reference per candidate, the N most similar
+                    chunks = self.similar_reference_chunks(td, n)
                 else:
                     h_t = p.encode(td, indicator=cfg.indicator)
                     h_tilde = self.reference_context(td, ref)
@@ -368,6 +393,21 @@ class DGACTransform(Transform):
         delta = F.frame_delta(self.cfg.reference_frame, td, bank[WINDOW][ref])
         return F.translate_window(TensorDict({keys.ACTION_CHUNK: chunk}, batch_size=[len(ref)]), delta)[
             keys.ACTION_CHUNK]
+
+    def similar_reference_chunks(self, td: TensorDictBase, n: int) -> Tensor:
+        """``candidate_source="references"``: for failed states ``td [R]``, the ``action_chunk`` of the ``n`` bank
+        frames most similar to each (the similarity alone, same instruction; fewer frames: repeated) moved into
+        the state's ``reference_frame`` -> ``[R, n, H, 20]``."""
+        bank = self._bank_on(td.device)
+        m = self.bank_size
+        q = self.similarity.features(td, self.value)
+        sim = self.similarity.score(q, bank[FEATURES].unsqueeze(0).expand(td.batch_size[0], m))  # [R, M]
+        group = td.get(keys.INSTRUCTION_ID, None)
+        if group is not None and keys.INSTRUCTION_ID in bank.keys():
+            sim = sim.masked_fill(group.view(-1, 1) != bank[keys.INSTRUCTION_ID].view(1, -1), -1.0)
+        top = sim.topk(min(n, m), dim=1).indices  # [R, n']
+        top = top[:, torch.arange(n, device=top.device) % top.shape[1]]
+        return torch.stack([self.reference_chunk(td, top[:, j]) for j in range(n)], dim=1)
 
     def _repair(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor]:
         """Recoverable states ``td [R]`` with references ``ref [R]`` -> ``(a* [R, H, 20], V(o^*) [R])``."""

@@ -611,9 +611,7 @@ class ProbeSetup:
 
 def dgac_config(schema, **overrides) -> DGACConfig:
     """``DGACConfig`` from a ``config.DGACSchema`` (a run's ``dgac`` settings) with ``overrides``."""
-    names = ("n_candidates", "top_k", "delta_v", "delta_s", "policy_steps", "dynamics_steps", "batch_size",
-             "similarity", "sigma_s", "bf16", "reference_frame")
-    return DGACConfig(**{**{n: getattr(schema, n) for n in names if hasattr(schema, n)}, **overrides})
+    return DGACConfig.from_schema(schema, **overrides)
 
 
 def bank_windows(episodes: list, window: WindowConfig, vocab, limit: int | None = MAX_BANK) -> TensorDictBase:

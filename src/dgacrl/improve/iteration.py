@@ -99,10 +99,8 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
         return empty, {"failed_states": 0, "recoverable": 0, "repaired": 0, "seconds": 0.0,
                        "scorer": cfg.dgac.scorer, "scored_states": 0}
     d = cfg.dgac
-    transform = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig(
-        n_candidates=d.n_candidates, top_k=d.top_k, delta_v=d.delta_v, delta_s=d.delta_s, selection=method.repair,
-        policy_steps=d.policy_steps, dynamics_steps=d.dynamics_steps, batch_size=d.batch_size,
-        similarity=d.similarity, sigma_s=d.sigma_s, bf16=d.bf16, seed=cfg.seed, reference_frame=d.reference_frame))
+    transform = DGACTransform(models["policy"], models["dynamics"], models["value"],
+                              DGACConfig.from_schema(d, selection=method.repair, seed=cfg.seed))
     references = all_set.__getitems__(reference)
     if crossfit is None:
         passes = [(models["value"], failed)]
