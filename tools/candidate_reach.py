@@ -69,19 +69,11 @@ def policy_under(policy, windows, steps: int, seed: int = 0) -> torch.Tensor:
         return C.sample_candidates(policy, h, h, torch.ones(b, 1), eps, steps)[:, 0].float()
 
 
-def moved_chunks(frame: str, td, refs) -> torch.Tensor:
-    """The references' ``action_chunk`` moved into the failed states' frame: ``td [B]``, ``refs [B]`` -> ``[B, H, 20]``."""
-    from dgacrl.dgac import frame as F
-
-    return F.translate_window(refs.select(keys.ACTION_CHUNK), F.frame_delta(frame, td, refs))[keys.ACTION_CHUNK]
-
-
 def main(argv: list[str] | None = None) -> int:
     from dgacrl.config import parse_assignments
     from dgacrl.data.windows import EpisodeWindows
     from dgacrl.dgac import DGACConfig, DGACTransform
     from dgacrl.dgac import candidates as C
-    from dgacrl.dgac import frame as F
     from dgacrl.dgac import retrieval as R
     from dgacrl.eval.probe import load_iteration
     from dgacrl.improve.iteration import dgac_inputs, failed_frames
@@ -133,11 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     for frame in args.frames.split(","):
         for w in args.w.split(","):
             lo, hi = _w_range(w)
-            tr = DGACTransform(policy, models["dynamics"], value, DGACConfig(
-                n_candidates=args.candidates, top_k=d.top_k, delta_v=2.0, delta_s=0.0, selection="none",
-                policy_steps=d.policy_steps, dynamics_steps=d.dynamics_steps, batch_size=d.batch_size,
-                similarity=d.similarity, sigma_s=d.sigma_s, seed=cfg.seed, reference_frame=frame, w_low=lo,
-                w_high=hi)).set_reference(refs)
+            tr = DGACTransform(policy, models["dynamics"], value, DGACConfig.from_schema(
+                d, n_candidates=args.candidates, delta_v=2.0, delta_s=0.0, selection="none", seed=cfg.seed,
+                reference_frame=frame, w_low=lo, w_high=hi)).set_reference(refs)
             dist, picked = [], []
             for rows in torch.arange(B).split(d.batch_size):
                 ref = tr(td[rows].clone())[keys.RETRIEVED_INDEX]
@@ -158,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     similarity = R.make_similarity(d.similarity, sigma_s=d.sigma_s)
     q_feat, b_feat = similarity.features(td, value), similarity.features(refs, value)
     frame = "object" if "object" in args.frames.split(",") else args.frames.split(",")[0]
+    # the transform's own reference pieces in this frame: moved chunks (reference_chunk), moved contexts
+    # (reference_window), the most similar frames (similar_references) and their chunks as scored candidates
+    ref_tr = DGACTransform(policy, models["dynamics"], value, DGACConfig.from_schema(
+        d, n_candidates=args.candidates, delta_v=2.0, delta_s=0.0, selection="none", seed=cfg.seed,
+        reference_frame=frame, candidate_source="references")).set_reference(refs)
     choices: dict[str, torch.Tensor] = {}
     for kk in args.top_k.split(","):
         top = M if kk == "all" else min(int(kk), M)
@@ -166,25 +161,30 @@ def main(argv: list[str] | None = None) -> int:
                                    refs.get(keys.INSTRUCTION_ID, None)).index
     oracle = torch.empty(B, dtype=torch.long)  # the bank frame whose moved chunk is nearest the expert's
     for i in range(B):
-        moved = moved_chunks(frame, td[i : i + 1].expand(M), refs)
+        moved = ref_tr.reference_chunk(td[i : i + 1].expand(M), torch.arange(M))
         oracle[i] = chunk_distance(moved, expert[i : i + 1].expand(M, -1, -1)).argmin()
     choices["oracle: the frame nearest the expert's chunk"] = oracle
     # one reference per candidate: the N most similar successful frames (similarity alone), each giving its moved
     # chunk (V2) and the policy's chunk under its context (w = 1); V(f(o, a)) picks among the N as DGAC would
-    top = similarity.score(q_feat, b_feat.unsqueeze(0).expand(B, M)).topk(min(args.candidates, M), dim=1).indices
+    batches = torch.arange(B).split(d.batch_size)
+    none = torch.zeros(B, dtype=torch.long)  # candidate_source=references retrieves its own references
+    moved_cands = [ref_tr.candidates(td[rows], none[rows]) for rows in batches]  # chunks, V(f) as DGAC scores them
+    top = ref_tr.similar_references(td, args.candidates)
     f = models["dynamics"].eval()
     for kind in ("moved chunk", "policy under it"):
-        chunks = torch.stack([
-            moved_chunks(frame, td, refs[top[:, j]]) if kind == "moved chunk" else
-            policy_under(policy, F.translate_window(refs[top[:, j]], F.frame_delta(frame, td, refs[top[:, j]])),
-                         d.policy_steps, seed=j) for j in range(top.shape[1])], 1)  # [B, N, H, 20]
+        if kind == "moved chunk":
+            chunks = torch.cat([c for c, _, _ in moved_cands])
+            values = torch.cat([v for _, v, _ in moved_cands])
+        else:
+            chunks = torch.stack([policy_under(policy, ref_tr.reference_window(td, top[:, j]), d.policy_steps, seed=j)
+                                  for j in range(top.shape[1])], 1)  # [B, N, H, 20]
+            noise = C.draw_noise(torch.Generator().manual_seed(cfg.seed), B, chunks.shape[1], tuple(chunks.shape[2:]),
+                                 (f.Lz, f.D), (f.Lp, f.Hp))
+            with torch.no_grad():
+                values = torch.cat([C.score_candidates(f, value, td[rows], chunks[rows], noise.eps_z[rows],
+                                                       noise.eps_p[rows], d.dynamics_steps, d.wrist_pose)
+                                    for rows in batches])
         n = chunks.shape[1]
-        noise = C.draw_noise(torch.Generator().manual_seed(cfg.seed), B, n, tuple(chunks.shape[2:]), (f.Lz, f.D),
-                             (f.Lp, f.Hp))
-        with torch.no_grad():
-            values = torch.cat([C.score_candidates(f, value, td[rows], chunks[rows], noise.eps_z[rows],
-                                                   noise.eps_p[rows], d.dynamics_steps, d.wrist_pose)
-                                for rows in torch.arange(B).split(d.batch_size)])
         dist = chunk_distance(chunks.flatten(0, 1), expert.repeat_interleave(n, 0)).view(B, n)
         nearest = dist.min(1).values
         picked = dist.gather(1, values.argmax(1, keepdim=True)).squeeze(1)
@@ -196,9 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, j in choices.items():
         ok = j >= 0
         jj = j.clamp_min(0)
-        moved = chunk_distance(moved_chunks(frame, td, refs[jj]), expert)[ok]
-        under = chunk_distance(policy_under(policy, F.translate_window(refs[jj], F.frame_delta(frame, td, refs[jj])),
-                                            d.policy_steps), expert)[ok]
+        moved = chunk_distance(ref_tr.reference_chunk(td, jj), expert)[ok]
+        under = chunk_distance(policy_under(policy, ref_tr.reference_window(td, jj), d.policy_steps), expert)[ok]
         retrieval.append(Reach(name, 100 * float(moved.mean()), None, 100 * float(under.mean()),
                                float((moved < 0.03).float().mean())))
 

@@ -394,10 +394,9 @@ class DGACTransform(Transform):
         return F.translate_window(TensorDict({keys.ACTION_CHUNK: chunk}, batch_size=[len(ref)]), delta)[
             keys.ACTION_CHUNK]
 
-    def similar_reference_chunks(self, td: TensorDictBase, n: int) -> Tensor:
-        """``candidate_source="references"``: for failed states ``td [R]``, the ``action_chunk`` of the ``n`` bank
-        frames most similar to each (the similarity alone, same instruction; fewer frames: repeated) moved into
-        the state's ``reference_frame`` -> ``[R, n, H, 20]``."""
+    def similar_references(self, td: TensorDictBase, n: int) -> Tensor:
+        """Bank rows ``[R, n]`` of the ``n`` frames most similar to each failed state of ``td [R]`` (the similarity
+        alone, same instruction; a bank of fewer frames is repeated), most similar first."""
         bank = self._bank_on(td.device)
         m = self.bank_size
         q = self.similarity.features(td, self.value)
@@ -406,7 +405,13 @@ class DGACTransform(Transform):
         if group is not None and keys.INSTRUCTION_ID in bank.keys():
             sim = sim.masked_fill(group.view(-1, 1) != bank[keys.INSTRUCTION_ID].view(1, -1), -1.0)
         top = sim.topk(min(n, m), dim=1).indices  # [R, n']
-        top = top[:, torch.arange(n, device=top.device) % top.shape[1]]
+        return top[:, torch.arange(n, device=top.device) % top.shape[1]]
+
+    def similar_reference_chunks(self, td: TensorDictBase, n: int) -> Tensor:
+        """``candidate_source="references"``: for failed states ``td [R]``, the ``action_chunk`` of their ``n``
+        most similar bank frames (``similar_references``) moved into the state's ``reference_frame``
+        (``reference_chunk``) -> ``[R, n, H, 20]``."""
+        top = self.similar_references(td, n)
         return torch.stack([self.reference_chunk(td, top[:, j]) for j in range(n)], dim=1)
 
     def _repair(self, td: TensorDictBase, ref: Tensor) -> tuple[Tensor, Tensor]:

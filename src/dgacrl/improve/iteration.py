@@ -293,13 +293,14 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
         if cfg.value_folds > 1:
             crossfit = crossfit_values(cfg, current, models, all_set, out)
 
+    # the models DGAC and its probe run with (dgac.value), loaded once
+    dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit) if method.repair is not None else (None, None)
     labels_path = out / "labels.pt"
     if not labels_path.is_file():
         relabels, dgac_stats = ({"index": torch.zeros(0, dtype=torch.long), "repaired": torch.zeros(0, dtype=torch.bool)},
                                 None)
         if method.repair is not None:
             log(f"iter{k}: DGAC ({method.repair}, dgac.value={cfg.dgac.value}) on failed states")
-            dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit)
             relabels, dgac_stats = repair_failed_states(cfg, method, dgac_models, all_set, store, info, guidance,
                                                         dgac_crossfit)
             log(f"iter{k}: DGAC {dgac_stats}")
@@ -319,7 +320,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
     probe = None
     if method.repair is not None and cfg.profile.probe_states > 0:
         log(f"iter{k}: counterfactual probe on {cfg.profile.probe_states} held-out states")
-        probe = iteration_probe(cfg, dgac_inputs(cfg, models, None)[0], info, store, out, guidance)
+        probe = iteration_probe(cfg, dgac_models, info, store, out, guidance)
 
     N = len(all_set)
     chunk = relabeled = None
