@@ -178,6 +178,25 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     d = res["oracle_distance"]
     assert d["repaired_states"] == res["repair"]["corrected"] and d["repair_to_expert_cm"] < 1e-4  # its own chunks
     assert d["own_to_expert_all_cm"] >= 0
+    # full DAgger: the expert at every 3rd frame of every rollout, successful ones too, never at a demo's frame
+    import torch
+
+    from dgacrl.data.windows import EpisodeWindows
+    from dgacrl.eval.probe import load_iteration
+    from dgacrl.improve.iteration import failed_frames
+
+    _, _, info, _, succ, fail = load_iteration(out, 1)
+    win = EpisodeWindows(succ + fail, info["window"], info["vocab"])
+    frames = study.rollout_frames(win, 3)
+    demo = torch.tensor([m.get("source") == "demo" for m in win.metas])  # per episode
+    assert len(frames) and not demo[win.frame_episode[frames]].any() and (win.frame_step[frames] % 3 == 0).all()
+    own_success = win.ep_success & ~demo
+    assert len(frames) > len(failed_frames(win, 3)) or not own_success.any()  # successful rollouts count too
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "expert",
+                       "--oracle-resume", "state", "--oracle-stride", "3", "--oracle-episodes", "rollouts",
+                       "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["episodes"] == "rollouts" and res["repair"]["states"] == len(frames)
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")
     # tools/candidate_reach.py: how near DGAC's candidates and its retrieved references come to the expert's chunk
@@ -195,6 +214,10 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     by_source = {r["source"].split(":")[0]: r for r in res["retrieval"]}
     assert len(by_source) == 3 and "oracle" in by_source  # top-2, similarity alone, the oracle
     assert all(by_source["oracle"]["mean_cm"] <= r["mean_cm"] + 1e-4 for r in res["retrieval"])  # the nearest
+    prof = res["profile"]  # what the failed states are, and where each retrieval's frames lie in their episodes
+    assert 0 <= prof["closed_hand"] <= 1 and prof["hand_object_cm"] >= 0 and prof["expert_travel_cm"] >= 0
+    assert set(prof["reference_step"]) == {r["source"] for r in res["retrieval"]}
+    assert all(0 <= v <= 1 for v in prof["reference_early"].values())
     # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
     store_files = sorted(p.name for p in (out / "store").rglob("*"))
     assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",
@@ -203,8 +226,6 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert res["extra_rollouts"]["episodes"] == 2
     assert [(r["variant"], r["guidance"]) for r in res["rows"]] == [("filtered", 1.0), ("contrast", 2.0)]
     assert res["rows"][1]["data"].startswith(f"{_filtered_episodes(rows['bc_demos']['data'])} demos vs ")
-    from dgacrl.eval.probe import load_iteration
-
     stored_succ = len(load_iteration(out, 1)[4])  # demos + the run's successful rollouts
     assert _filtered_episodes(res["rows"][0]["data"]) == stored_succ + res["extra_rollouts"]["successes"]
     assert sorted(p.name for p in (out / "store").rglob("*")) == store_files

@@ -53,6 +53,46 @@ class Reach:
         return f"| {self.source} | {self.mean_cm:.1f}{extra} | {self.selected_cm:.1f} | {self.within_3cm:.0%} |"
 
 
+@dataclass
+class StateProfile:
+    """What DGAC's failed states are, what the expert does there, and which bank frames hold its correction."""
+
+    closed_hand: float  # share of failed states whose hand 0 is closed (wrist closure > 0.5)
+    hand_object_cm: float  # mean distance of hand 0 to the nearest object token
+    expert_travel_cm: float  # mean distance from the hand to where the expert's chunk ends
+    expert_opens: float  # share of states where the expert's chunk ends with the hand open (closure < 0.5)
+    reference_step: dict[str, float]  # per retrieval: the mean step of the chosen frame in its episode
+    reference_early: dict[str, float]  # per retrieval: share of chosen frames in the first 10 steps
+
+    def text(self) -> str:
+        rows = [f"- failed states: hand closed {self.closed_hand:.0%}, {self.hand_object_cm:.1f} cm from the nearest "
+                f"object; the expert's chunk ends {self.expert_travel_cm:.1f} cm away, with the hand open in "
+                f"{self.expert_opens:.0%}"]
+        rows += [f"- {name}: the frame's step in its episode {self.reference_step[name]:.1f} on average, "
+                 f"{self.reference_early[name]:.0%} within the first 10 steps" for name in self.reference_step]
+        return "\n".join(rows)
+
+
+def state_profile(all_set, failed, reference, td, expert, choices: dict) -> StateProfile:
+    """``StateProfile`` of failed states ``td [B]`` (global ``failed [B]``), the expert's chunks ``[B, H, 20]``
+    and each retrieval's chosen bank rows ``choices[name] [B]`` (rows of ``reference``; -1: none)."""
+    from dgacrl.geometry import CLOSURE, POS
+    from dgacrl.world_state import TOKEN_POSITION, object_token_mask
+
+    hand = td[keys.WRIST][:, POS].float()
+    obj = object_token_mask(td[keys.TOKENS], td[keys.TOKEN_MASK])
+    gap = (td[keys.TOKENS][..., TOKEN_POSITION].float() - hand[:, None]).norm(dim=-1).masked_fill(~obj, float("inf"))
+    step = all_set.frame_step[reference].float()
+    picked = {name: j[j >= 0] for name, j in choices.items()}
+    return StateProfile(
+        closed_hand=float((td[keys.WRIST][:, CLOSURE] > 0.5).float().mean()),
+        hand_object_cm=100 * float(gap.min(1).values.mean()),
+        expert_travel_cm=100 * float((expert[:, -1, POS] - hand).norm(dim=-1).mean()),
+        expert_opens=float((expert[:, -1, CLOSURE] < 0.5).float().mean()),
+        reference_step={n: float(step[j].mean()) for n, j in picked.items()},
+        reference_early={n: float((step[j] < 10).float().mean()) for n, j in picked.items()})
+
+
 def _w_range(text: str) -> tuple[float, float]:
     lo, _, hi = text.partition(":")
     return float(lo), float(hi or lo)
@@ -164,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         moved = ref_tr.reference_chunk(td[i : i + 1].expand(M), torch.arange(M))
         oracle[i] = chunk_distance(moved, expert[i : i + 1].expand(M, -1, -1)).argmin()
     choices["oracle: the frame nearest the expert's chunk"] = oracle
+    profile = state_profile(all_set, failed, reference, td, expert, choices)
+    print("What the failed states are and where their best references lie:\n" + profile.text(), flush=True)
     # one reference per candidate: the N most similar successful frames (similarity alone), each giving its moved
     # chunk (V2) and the policy's chunk under its context (w = 1); V(f(o, a)) picks among the N as DGAC would
     batches = torch.arange(B).split(d.batch_size)
@@ -210,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| reference | its moved chunk (V2) | the policy under it (w = 1) | moved chunk < 3 cm |\n|---|---|---|---|")
     for r in retrieval:
         print(r.line())
-    result = {"run": str(run), "iteration": k, "failed_states": B, "bank": M,
+    result = {"run": str(run), "iteration": k, "failed_states": B, "bank": M, "profile": asdict(profile),
               "own_cm": 100 * float(own.mean()), "own_within_3cm": float((own < 0.03).float().mean()),
               "candidates": [asdict(r) for r in candidates], "retrieval_frame": frame,
               "retrieval": [asdict(r) for r in retrieval], "seconds": time.perf_counter() - t0}

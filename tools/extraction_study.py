@@ -91,6 +91,15 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
     return sums
 
 
+def rollout_frames(all_set, stride: int) -> torch.Tensor:
+    """Global indices ``[F]`` of every ``stride``-th frame of the iteration's rollouts (every episode that is not a
+    demo, successful or not), without terminal frames: ``--oracle-episodes rollouts`` (full DAgger)."""
+    step = all_set.frame_step
+    last = step == all_set.ep_len[all_set.frame_episode] - 1
+    demo = torch.tensor([m.get("source") == "demo" for m in all_set.metas])[all_set.frame_episode]
+    return torch.nonzero(~demo & ~last & (step % stride == 0)).squeeze(-1)
+
+
 def main(argv=None) -> int:
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
     from dgacrl.improve.iteration import (crossfit_values, dgac_inputs, extraction_labels, failed_frames,
@@ -139,6 +148,9 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-stride", type=int, default=None,
                     help="give the oracle's chunks to every K-th frame of the failed episodes (default: the states "
                          "DGAC processed, every repair_stride-th)")
+    ap.add_argument("--oracle-episodes", default="failed", choices=("failed", "rollouts"),
+                    help="whose frames the oracle relabels: the failed episodes' (DGAC's states), or every rollout's, "
+                         "successful ones too (full DAgger on the iteration's rollouts; the demos keep their chunks)")
     ap.add_argument("--oracle-before", type=int, default=None,
                     help="give the oracle's chunks only to failed states before this step of their episode")
     ap.add_argument("--compare-oracle", action="store_true",
@@ -233,13 +245,16 @@ def main(argv=None) -> int:
             env.close()
 
     if args.oracle is not None:
-        states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
+        if args.oracle_episodes == "rollouts":
+            states = rollout_frames(all_set, args.oracle_stride or cfg.profile.repair_stride)
+        else:
+            states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
         relabels, oracle_stats = expert_at(states, resume=args.oracle_resume)
         if args.oracle == "expert-recovered":
             relabels["repaired"] = relabels["repaired"] & relabels["recovered"]
         if args.oracle_before is not None:
             relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.oracle_before)
-        repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume,
+        repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume, "episodes": args.oracle_episodes,
                         "before": args.oracle_before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
     oracle_distance = None
