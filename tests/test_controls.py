@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from dgacrl import keys
 from dgacrl.config import ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.eval.probe import load_iteration
@@ -178,3 +179,47 @@ def test_controls_in_a_multirun(pretrained, tmp_path):  # noqa: F811
           f"hydra.sweep.dir={tmp_path}/multi", *TINY, *PROFILE])
     res = [json.loads(p.read_text()) for p in (tmp_path / "multi").rglob("results.json")]
     assert sorted(r["method"] for r in res) == ["bc_matched", "filtered_bc"]
+
+
+def test_dagger_ceiling_relabels_the_failed_states_with_the_expert(pretrained, tmp_path):  # noqa: F811
+    """method=dagger: the scripted expert's chunk at every failed state DGAC would repair goes to D_repair, and the
+    policy is re-extracted by plain BC on D_succ and those windows; no f / V work."""
+    from dgacrl.improve.iteration import failed_frames
+    from dgacrl.improve.oracle import expert_corrections
+    from dgacrl.improve.run_setup import run_env
+
+    assert get_method("dagger").loop and not get_method("dagger").uses_values
+    out = tmp_path / "dagger"
+    res = _improve(pretrained, out, "dagger")
+    it = json.loads((out / "stages.json").read_text())["done"]["iter1"]
+    assert it["guidance"] == 1.0 and not (out / "iter1" / "fv.pt").exists()
+    d = res["dgac"]
+    assert d["scorer"] == "expert" and d["repaired"] == d["failed_states"] == d["recoverable"]
+    saved = torch.load(out / "iter1" / "labels.pt", weights_only=False)
+    assert saved["labels"] == {} and int(saved["relabels"]["repaired"].sum()) == d["repaired"]
+    cfg = read_run(out)[0]
+    info = load_bundle(out / "iter1" / "models.pt")[1]
+    store = open_store(cfg, info)
+    try:
+        all_set = EpisodeWindows(store.episodes("success", require=True) + store.episodes("fail"),
+                                 info["window"], info["vocab"])
+        rep = store.repairs()
+    finally:
+        store.close()
+    failed = failed_frames(all_set, cfg.profile.repair_stride)
+    assert torch.equal(saved["relabels"]["index"], failed) and len(rep) == len(failed)
+    n_succ = int(all_set.ep_success[all_set.frame_episode].sum())
+    assert it["windows"] == n_succ + d["repaired"]  # D_succ and the relabeled failed windows
+    assert len(failed)  # the tiny policy fails: the stored chunks are the expert's, independently recomputed
+    env = run_env(cfg, info)
+    try:
+        expert = expert_corrections(env, all_set, failed, to_end=False, resume="state")[0]["action_chunk"]
+    finally:
+        env.close()
+    assert torch.allclose(rep[keys.ACTION_CHUNK].float(), expert.float())
+    assert torch.equal(rep[keys.ORIGINAL_ACTION], all_set.__getitems__(failed)[keys.ACTION_CHUNK])
+    assert not torch.equal(rep[keys.ACTION_CHUNK], rep[keys.ORIGINAL_ACTION])
+    # the expert knows where to resume on Box only: another task is refused before any work
+    with pytest.raises(SystemExit, match="method=dagger resumes the scripted expert"):
+        _improve(pretrained, tmp_path / "table", "dagger", "task=table", "robot=stretch")
+    assert not (tmp_path / "table" / "stages.json").exists()

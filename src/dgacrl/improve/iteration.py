@@ -21,7 +21,7 @@ import torch
 from dgacrl import keys
 from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
-from dgacrl.improve.methods import Method, extraction_steps
+from dgacrl.improve.methods import EXPERT_REPAIR, Method, extraction_steps
 from dgacrl.improve.policy_update import extraction_indicator, extraction_sampling, train_policy
 from dgacrl.improve.run_files import write_json_atomic
 from dgacrl.improve.run_setup import log, rollout_env, run_env, task_instruction, trainer_settings
@@ -87,7 +87,6 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     the scorer's (``scorer``, ``scored_states``, ``scorer_seconds``, ...). With ``crossfit`` the failed states
     of fold k are gated and scored by V_k, with the reference bank valued by the same V_k (improve/crossfit.py).
     """
-    from dgacrl.data.experience import store_episode_ids
     from dgacrl.dgac import DGACConfig, DGACTransform
 
     succ_frames = all_set.ep_success[all_set.frame_episode]
@@ -142,14 +141,8 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     finally:
         if env is not None:
             env.close()
-    if store is not None:  # D_repair in the store: the relabeled windows, keyed by store episode id and frame
-        store.clear_repairs(save=False)
-        ids = store_episode_ids(all_set)
-        rep = td.select(keys.ACTION_CHUNK, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX, keys.SIMILARITY,
-                        keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN, keys.ORIGINAL_ACTION).clone()
-        rep[keys.EPISODE] = ids[td[keys.EPISODE]]
-        rep[keys.STEP] = td[keys.STEP]
-        store.add_repairs(rep)
+    if store is not None:
+        store_repairs(store, all_set, td)
     stats = transform.stats()
     stats["seconds"] = seconds
     stats["failed_states"] = int(len(failed))
@@ -165,6 +158,52 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     relabels = {"index": failed, "action_chunk": td[keys.ACTION_CHUNK], "repaired": td[keys.REPAIRED],
                 "value_gain": td[keys.VALUE_GAIN]}
     return relabels, stats
+
+
+def store_repairs(store, all_set: EpisodeWindows, td) -> None:
+    """D_repair in the store: the relabeled windows ``td [R]`` of ``all_set`` (``REPAIR_KEYS``), keyed by store
+    episode id and frame; the previous iteration's D_repair is replaced."""
+    from dgacrl.data.experience import store_episode_ids
+
+    store.clear_repairs(save=False)
+    ids = store_episode_ids(all_set)
+    rep = td.select(keys.ACTION_CHUNK, keys.REPAIRED, keys.RECOVERABLE, keys.RETRIEVED_INDEX, keys.SIMILARITY,
+                    keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN, keys.ORIGINAL_ACTION).clone()
+    rep[keys.EPISODE] = ids[td[keys.EPISODE]]
+    rep[keys.STEP] = td[keys.STEP]
+    store.add_repairs(rep)
+
+
+def expert_repairs(cfg, all_set: EpisodeWindows, store, info: dict) -> tuple[dict, dict]:
+    """``method=dagger`` (the DAgger ceiling; simulation only): the scripted expert's chunk at the failed states DGAC
+    would repair (``failed_frames``, every ``repair_stride``-th), resumed where the demos would be
+    (``improve/oracle.expert_corrections``, ``resume="state"``), in place of DGAC's selection. Returns
+    ``(relabels, stats)`` as ``repair_failed_states`` does; D_repair in the store holds the expert's chunks (no
+    reference, similarity or value: zeros)."""
+    from dgacrl.improve.oracle import expert_corrections
+
+    failed = failed_frames(all_set, cfg.profile.repair_stride)
+    env = run_env(cfg, info)
+    try:
+        relabels, oracle = expert_corrections(env, all_set, failed, to_end=False, resume="state")
+    finally:
+        env.close()
+    if store is not None and len(failed):
+        td = all_set.__getitems__(failed)
+        n = len(failed)
+        td[keys.ORIGINAL_ACTION] = td[keys.ACTION_CHUNK].clone()
+        td[keys.ACTION_CHUNK] = relabels["action_chunk"].to(td[keys.ACTION_CHUNK].dtype)
+        td[keys.REPAIRED] = relabels["repaired"]
+        td[keys.RECOVERABLE] = relabels["repaired"].clone()
+        td[keys.RETRIEVED_INDEX] = torch.full((n,), -1, dtype=torch.long)
+        for key in (keys.SIMILARITY, keys.VALUE_GAP, keys.PRED_VALUE, keys.VALUE_GAIN):
+            td[key] = torch.zeros(n)
+        store_repairs(store, all_set, td)
+    repaired = int(relabels["repaired"].sum())
+    stats = {"failed_states": int(len(failed)), "recoverable": repaired, "repaired": repaired,
+             "seconds": float(oracle.seconds), "corrections_per_s": len(failed) / oracle.seconds if oracle.seconds
+             else float("nan"), "scorer": "expert", "scored_states": repaired}
+    return {k: relabels[k] for k in ("index", "action_chunk", "repaired", "value_gain")}, stats
 
 
 def simulator_scorer(cfg, models, info: dict, all_set: EpisodeWindows, guidance: float):
@@ -257,11 +296,15 @@ def crossfit_values(cfg, current: Path, models, all_set: EpisodeWindows, out: Pa
     return crossfit
 
 
-def extraction_windows(method: Method, all_set: EpisodeWindows) -> torch.Tensor:
+def extraction_windows(method: Method, all_set: EpisodeWindows, repaired: torch.Tensor | None = None) -> torch.Tensor:
     """Global window indices ``[N']`` the policy is extracted from: all of ``all_set`` (D_succ ∪ D_fail, with
-    D_repair's relabels), or with ``method.data == "success"`` only D_succ's (success-filtered BC)."""
+    D_repair's relabels), with ``method.data == "success"`` only D_succ's (success-filtered BC), with ``"repair"``
+    D_succ's and the repaired windows ``repaired [N]`` (bool over ``all_set``)."""
+    succ = all_set.ep_success[all_set.frame_episode]
     if method.data == "success":
-        return torch.nonzero(all_set.ep_success[all_set.frame_episode]).squeeze(-1)
+        return torch.nonzero(succ).squeeze(-1)
+    if method.data == "repair":
+        return torch.nonzero(succ | (torch.zeros_like(succ) if repaired is None else repaired)).squeeze(-1)
     return torch.arange(len(all_set))
 
 
@@ -294,12 +337,17 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
             crossfit = crossfit_values(cfg, current, models, all_set, out)
 
     # the models DGAC and its probe run with (dgac.value), loaded once
-    dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit) if method.repair is not None else (None, None)
+    dgac = method.repair is not None and method.repair != EXPERT_REPAIR  # DGAC itself repairs the failed states
+    dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit) if dgac else (None, None)
     labels_path = out / "labels.pt"
     if not labels_path.is_file():
         relabels, dgac_stats = ({"index": torch.zeros(0, dtype=torch.long), "repaired": torch.zeros(0, dtype=torch.bool)},
                                 None)
-        if method.repair is not None:
+        if method.repair == EXPERT_REPAIR:
+            log(f"iter{k}: the scripted expert relabels the failed states (method=dagger: the DAgger ceiling)")
+            relabels, dgac_stats = expert_repairs(cfg, all_set, store, info)
+            log(f"iter{k}: expert {dgac_stats}")
+        elif dgac:
             log(f"iter{k}: DGAC ({method.repair}, dgac.value={cfg.dgac.value}) on failed states")
             relabels, dgac_stats = repair_failed_states(cfg, method, dgac_models, all_set, store, info, guidance,
                                                         dgac_crossfit)
@@ -318,7 +366,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
 
     # the probe judges the f and V DGAC used, with the policy that collected this iteration's rollouts
     probe = None
-    if method.repair is not None and cfg.profile.probe_states > 0:
+    if dgac and cfg.profile.probe_states > 0:
         log(f"iter{k}: counterfactual probe on {cfg.profile.probe_states} held-out states")
         probe = iteration_probe(cfg, dgac_models, info, store, out, guidance)
 
@@ -329,7 +377,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
         relabeled = torch.zeros(N, dtype=torch.bool)
         chunk[relabels["index"]] = relabels["action_chunk"]
         relabeled[relabels["index"]] = relabels["repaired"]
-    idx = extraction_windows(method, all_set)
+    idx = extraction_windows(method, all_set, relabeled)
 
     def subset(x):
         return None if x is None else x[idx]

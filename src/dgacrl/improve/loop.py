@@ -29,7 +29,7 @@ import torch
 from dgacrl.config import ImproveConfig, ProfileSchema
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve.iteration import run_iteration
-from dgacrl.improve.methods import get_method
+from dgacrl.improve.methods import EXPERT_REPAIR, get_method
 from dgacrl.improve.run_files import cache_lock, file_digest, read_json, write_json_atomic
 from dgacrl.improve.run_log import write_run_log
 from dgacrl.improve.policy_update import train_policy
@@ -526,12 +526,20 @@ def run_improve(cfg: ImproveConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     method = get_method(cfg.method)
     redo_targets(cfg, method)  # an unknown redo= stage, before any work
-    if cfg.dgac.scorer != "learned" and method.repair is not None:  # the simulator scorers restore states
+    expert = method.repair == EXPERT_REPAIR  # method=dagger: the scripted expert relabels restored failed states
+    if expert:
+        from dgacrl.improve.oracle import RESUME_PHASE
+
+        if cfg.task not in RESUME_PHASE:
+            raise ValueError(f"method=dagger resumes the scripted expert at failed states of {sorted(RESUME_PHASE)} "
+                             f"only, not task={cfg.task}: add its subgoal -> phase names to RESUME_PHASE "
+                             "(dgacrl/improve/oracle.py) or choose another method.")
+    if (cfg.dgac.scorer != "learned" and method.repair is not None) or expert:  # these restore failed states
         from dgacrl.improve.sim_scorer import check_can_snapshot
 
         env = _env(cfg, None)
         try:
-            check_can_snapshot(env, cfg.dgac.scorer)
+            check_can_snapshot(env, "expert (method=dagger)" if expert else cfg.dgac.scorer)
         finally:
             env.close()
     out = Path(cfg.out)

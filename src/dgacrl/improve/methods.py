@@ -27,18 +27,24 @@ class Method:
     repair: str | None  # DGAC selection mode (None: no DGAC)
     extraction: str  # "bc" | "awr" | "cfgrl"
     description: str
-    data: str = "all"  # extraction data: "all" = D_succ ∪ D_fail (D_repair where repaired) | "success" = D_succ
+    #: extraction data: "all" = D_succ ∪ D_fail (D_repair where repaired) | "success" = D_succ | "repair" = D_succ ∪
+    #: the repaired windows of D_repair (the failed states that were not relabeled are left out)
+    data: str = "all"
     matched_bc: bool = False  # the BC stage gets the policy updates of a loop run (``loop_policy_updates``)
 
     @property
     def uses_values(self) -> bool:
         """Whether the iterations need f and V (fine-tuned, cross-fitted, labeling the windows): DGAC's repair and
         the advantage-based extractions do; success-filtered BC does not, and skips them."""
-        return self.repair is not None or self.extraction != "bc"
+        return (self.repair is not None and self.repair != EXPERT_REPAIR) or self.extraction != "bc"
 
     def bc_steps(self, profile) -> int:
         """Policy updates of the BC stage: ``profile.bc_steps``, or a whole loop's with ``matched_bc``."""
         return loop_policy_updates(profile) if self.matched_bc else profile.bc_steps
+
+
+#: ``Method.repair`` of the DAgger ceiling: the scripted expert relabels the failed states instead of DGAC
+EXPERT_REPAIR = "expert"
 
 
 def extraction_steps(profile) -> int:
@@ -65,6 +71,10 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("v3", True, "random", "cfgrl", "V3: a random composed candidate"),
     Method("v4", True, "median", "cfgrl", "V4: the median-value candidate"),
     Method("v5", True, "min", "cfgrl", "V5: the minimum-value candidate"),
+    Method("dagger", True, EXPERT_REPAIR, "bc", "DAgger ceiling (simulation only, not a method): the scripted "
+           "expert's chunk at every failed state DGAC would repair (improve/oracle.py, resumed where the demos would "
+           "be), plain BC on D_succ ∪ D_repair: what a perfect relabeler of the loop's failed states gives",
+           data="repair"),
 )}
 
 
