@@ -162,10 +162,10 @@ def test_probe_summary_on_the_loop_models(tiny, monkeypatch):
     from dgacrl.config import ImproveConfig
     from dgacrl.data.episode import list_episodes, load_episode
     from dgacrl.envs import make_env
-    from dgacrl.improve import loop
+    from dgacrl.improve import run_setup
     from dgacrl.train.bundle import load_bundle
 
-    monkeypatch.setattr(loop, "_env", lambda cfg, info: make_env(cfg.task, cfg.robot, task_kwargs={"max_steps": 40}, obs={
+    monkeypatch.setattr(run_setup, "run_env", lambda cfg, info: make_env(cfg.task, cfg.robot, task_kwargs={"max_steps": 40}, obs={
         "history": info["window"].history, "n_points": info["config"].shapes.n_points}))
     models, info = load_bundle(tiny / "models.pt")
     succ = [load_episode(p) for p in list_episodes(tiny / "human")]

@@ -25,7 +25,8 @@ import torch
 
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve import advantage as A
-from dgacrl.improve.loop import _env, open_store, read_run
+from dgacrl.improve.loop import open_store, read_run
+from dgacrl.improve.run_setup import run_env
 from dgacrl.train.bundle import load_bundle
 
 
@@ -51,7 +52,7 @@ def label_rows(run: Path, k: int, labels: list[str], percentile: float = A.DEFAU
                            f"{len(saved['labels']['advantage'])}: the store does not match the run.")
     subgoal = None
     if "subgoal" in labels:
-        env = _env(cfg, info)
+        env = run_env(cfg, info)
         try:
             subgoal = A.replay_subgoals(env, ds)
         finally:

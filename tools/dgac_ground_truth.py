@@ -41,7 +41,7 @@ from dgacrl.eval.pretrain_metrics import roc_auc
 from dgacrl.eval.probe import (Episode, PolicyContinuation, Snapshot, bank_windows, dgac_config, episode_windows,
                                execute_chunk, load_iteration, pair_accuracy)
 from dgacrl.eval.stats import wilson_interval
-from dgacrl.improve.loop import _env, _instruction
+from dgacrl.improve.run_setup import run_env, task_instruction
 from dgacrl.improve.rollouts import make_actor
 
 VARIANTS = ("original", "max", "median", "min", "random")
@@ -133,8 +133,8 @@ def main(argv: list[str] | None = None) -> dict:
     transform.set_reference(bank_windows(succ, window, vocab, limit=None))
     stride = cfg.profile.repair_stride
 
-    env = _env(cfg, info)
-    policy = PolicyContinuation(make_actor(models["policy"], info, _instruction(cfg), guidance=guidance,
+    env = run_env(cfg, info)
+    policy = PolicyContinuation(make_actor(models["policy"], info, task_instruction(cfg), guidance=guidance,
                                            seed=args.seed, execute=cfg.execute))
     rng = np.random.default_rng(args.seed)
     rows, n_fail, n_states, n_rec = [], 0, 0, 0

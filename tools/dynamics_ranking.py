@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from dgacrl.config import parse_assignments
-    from dgacrl.improve.loop import _trainer_cfg
+    from dgacrl.improve.run_setup import trainer_settings
 
     overrides = parse_assignments([kv for group in args.set for kv in group.split(",")])
     if set(overrides) - set(TRAINING_FIELDS):
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     train = EpisodeWindows(episodes, window, vocab)
     print(f"f trained on {len(episodes)} episodes, {len(train)} windows (run {run}, iteration {args.iteration}"
           + (f", + {args.data}" if args.data else "") + ")", flush=True)
-    tcfg = _trainer_cfg(cfg)
+    tcfg = trainer_settings(cfg)
     if args.lr is not None:
         tcfg = replace(tcfg, lr=args.lr)
     value = models["value"].eval()

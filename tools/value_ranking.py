@@ -165,7 +165,8 @@ def main(argv=None) -> int:
     rows = [("dump (the probe's V)", figures(np.stack([r["v_of_real"].numpy() for r in records]),
                                               np.stack([r["v_of_f"].numpy() for r in records]), outcomes))]
 
-    from dgacrl.improve.loop import _trainer_cfg, start_bundle
+    from dgacrl.improve.loop import start_bundle
+    from dgacrl.improve.run_setup import trainer_settings
 
     run = Path(args.run)
     cfg, models, info, _, succ, fail = load_iteration(run, args.iteration)
@@ -191,7 +192,7 @@ def main(argv=None) -> int:
         rows += feature_baseline_rows(mlp, outcomes)
     if args.kinematic:
         rows += kinematic_rows(models["value"], records, outcomes, mlp)
-    tcfg = _trainer_cfg(cfg)
+    tcfg = trainer_settings(cfg)
     for steps in (int(s) for s in args.steps.split(",") if s.strip()):
         t0 = time.perf_counter()
         real, pred = [], []

@@ -689,14 +689,15 @@ def setup_from_loop(cfg, models: dict, info: dict, succ: list, guidance: float, 
     """A ``ProbeSetup`` for the loop's models in memory: ``cfg`` the run's ``ImproveConfig``, ``models`` /
     ``info`` a bundle's (policy that collects the rollouts, f and V as DGAC uses them), ``succ`` D_succ
     episodes, ``guidance`` the policy's CFG weight; the policy continues with I = 1 as in the rollouts."""
-    from dgacrl.improve.loop import _env, _instruction
+    from dgacrl.improve import run_setup
     from dgacrl.improve.rollouts import make_actor
 
     for m in models.values():
         m.eval()
     window, vocab = replace(info["window"], indicator=1), info["vocab"]
-    env = _env(cfg, info)
-    actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, seed=seed, execute=cfg.execute)
+    env = run_setup.run_env(cfg, info)
+    actor = make_actor(models["policy"], info, run_setup.task_instruction(cfg), guidance=guidance, seed=seed,
+                       execute=cfg.execute)
     base = env.unwrapped
     return ProbeSetup(models=models, window=window, vocab=vocab, bank=bank_windows(succ, window, vocab),
                       dgac=dgac_config(cfg.dgac, indicator=1), env=env, policy=PolicyContinuation(actor),

@@ -34,8 +34,7 @@ from dgacrl.improve.run_files import cache_lock, file_digest, read_json, write_j
 from dgacrl.improve.run_log import write_run_log
 from dgacrl.improve.policy_update import train_policy
 from dgacrl.improve.rollouts import make_policy, record
-from dgacrl.improve.run_setup import log, rollout_env as _rollout_env, run_env as _env  # noqa: F401
-from dgacrl.improve.run_setup import task_instruction as _instruction, trainer_settings as _trainer_cfg  # noqa: F401
+from dgacrl.improve.run_setup import log, rollout_env, run_env, task_instruction
 from dgacrl.seeds import ADAPT_SEEDS, DEMO_SEEDS, EVAL_SEED_BASE, ROLLOUT_SEEDS, SEED_STRIDE  # noqa: F401
 from dgacrl.train.bundle import load_bundle, save_bundle
 
@@ -395,7 +394,7 @@ def check_task_instruction(cfg: ImproveConfig, bundle: Path) -> Path:
     """``bundle`` if its instruction vocabulary holds the task's instruction (the BC demos, rollouts and
     evaluation are conditioned on it); else ``ValueError`` saying how to get a bundle that does."""
     vocab = load_bundle(bundle)[1]["vocab"]
-    instruction = _instruction(cfg)
+    instruction = task_instruction(cfg)
     if instruction not in vocab:
         raise ValueError(
             f"The human-pretrained bundle {bundle} does not know the instruction of task={cfg.task!r} "
@@ -461,8 +460,8 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
     """Success of the policy on evaluation seeds ``first_seed, ...`` (≥ EVAL_SEED_BASE)."""
     if first_seed < EVAL_SEED_BASE:
         raise ValueError(f"evaluation seed {first_seed} overlaps the training seeds (< {EVAL_SEED_BASE}).")
-    policy = make_policy(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
-    _, stats = record(_rollout_env(cfg, info), policy, list(range(first_seed, first_seed + episodes)), "eval",
+    policy = make_policy(models["policy"], info, task_instruction(cfg), guidance=guidance, execute=cfg.execute)
+    _, stats = record(rollout_env(cfg, info), policy, list(range(first_seed, first_seed + episodes)), "eval",
                       desc=desc, workers=cfg.workers, frames=False)
     lo, hi = stats.ci95
     return {"success_rate": stats.success_rate, "successes": stats.successes, "episodes": stats.episodes,
@@ -486,7 +485,7 @@ def policy_videos(cfg: ImproveConfig, out: Path, policies: list[tuple[str, Path,
     rows = []
     for label, bundle, guidance in policies:
         models, info = load_bundle(bundle)
-        env = _env(cfg, info)
+        env = run_env(cfg, info)
         try:  # the videos are optional: a machine without an OpenGL backend gets the run without them
             env.reset(seed=cfg.eval_seed)
             env.unwrapped.render_camera(96, 128)
@@ -495,7 +494,7 @@ def policy_videos(cfg: ImproveConfig, out: Path, policies: list[tuple[str, Path,
             log(f"policy videos skipped: the head camera cannot render here ({type(err).__name__}: {err}); set "
                 f"MUJOCO_GL to a backend this machine has (egl, osmesa, glfw) or gifs=0", logging.WARNING)
             return []
-        actor = make_actor(models["policy"], info, _instruction(cfg), guidance=guidance, execute=cfg.execute)
+        actor = make_actor(models["policy"], info, task_instruction(cfg), guidance=guidance, execute=cfg.execute)
         try:
             for seed in range(cfg.eval_seed, cfg.eval_seed + cfg.gifs):
                 frames: list = []
@@ -537,7 +536,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     if (cfg.dgac.scorer != "learned" and method.repair is not None) or expert:  # these restore failed states
         from dgacrl.improve.sim_scorer import check_can_snapshot
 
-        env = _env(cfg, None)
+        env = run_env(cfg, None)
         try:
             check_can_snapshot(env, "expert (method=dagger)" if expert else cfg.dgac.scorer)
         finally:
@@ -574,13 +573,13 @@ def run_improve(cfg: ImproveConfig) -> dict:
     if not stages.done("demos"):
         from dgacrl.eval.policy_module import StepActorModule
 
-        env = _env(cfg, info)
+        env = run_env(cfg, info)
         demo_expert = make_expert(env, noise=p.demo_noise, seed=base_seed + DEMO_SEEDS)
         expert = StepActorModule(demo_expert.act, demo_expert.reset)
         demos, seed = [], base_seed + DEMO_SEEDS
         while len(demos) < p.demos:  # the expert's generator goes on from call to call: one in-process worker
             need = p.demos - len(demos)
-            eps, _ = record(_rollout_env(cfg, info), expert, list(range(seed, seed + need)), "demo", keep="success",
+            eps, _ = record(rollout_env(cfg, info), expert, list(range(seed, seed + need)), "demo", keep="success",
                             workers=1)
             demos += eps
             seed += need
