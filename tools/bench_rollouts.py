@@ -3,9 +3,10 @@
 Both play a bundle's policy (``make_policy_module`` / its step-by-step twin ``PolicyActor``) on the same
 evaluation seeds; the episode of a seed is the same on both paths (noise from the episode's seed), so the
 tool also checks that successes and lengths agree seed by seed. Goal: ratio >= 1.7 on 2 cores. The same seeds
-in W independent forked copies of the loop give the machine's own ceiling (``machine_ratio``).
-The seeds run in ``--rounds`` consecutive parts, the two paths in turn (sequential first, then collectors
-first, ...), so a load that comes and goes on a shared machine weighs on both alike.
+in W independent forked copies of the loop give the machine's own ceiling (``machine_ratio``), and in W
+forked copies of TorchRL's in-process ``env.rollout`` with the module (``independent_torchrl_ratio``) the
+collectors' path without its workers' machinery. The seeds run in ``--rounds`` consecutive parts, the paths in
+turn (forward, then backward, ...), so a load that comes and goes on a shared machine weighs on all alike.
 
     python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --rounds 1]
 
@@ -32,16 +33,17 @@ def sequential(env, actor, seeds: list[int]) -> list[tuple[bool, int]]:
     return out
 
 
-def independent(gym_env, actor, seeds: list[int], processes: int) -> list[tuple[bool, int]]:
-    """The machine's own ceiling for W workers: the sequential loop in ``processes`` forked processes, each on
-    ``seeds[w::W]``, sharing nothing (no collector, no IPC but the results)."""
+def independent(play, seeds: list[int], processes: int) -> list[tuple[bool, int]]:
+    """``play(seeds) -> [(success, steps)]`` in ``processes`` forked processes, each on ``seeds[w::W]``, sharing
+    nothing (no collector, no IPC but the results): with the sequential loop, the machine's own ceiling for W
+    workers; with TorchRL's in-process ``env.rollout``, the same without the collector's machinery."""
     import multiprocessing as mp
 
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
 
     def work(w):
-        queue.put((w, sequential(gym_env, actor, seeds[w::processes])))
+        queue.put((w, play(seeds[w::processes])))
 
     procs = [ctx.Process(target=work, args=(w,)) for w in range(processes)]
     for p in procs:
@@ -91,22 +93,31 @@ def main() -> None:
 
     actor = PolicyActor(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
     policy = make_policy_module(models["policy"], info["window"], iid, indicator=1, guidance=guidance)
-    loop, collected, alone, t_loop, t_coll, t_alone, cpu_loop, cpu_coll = [], [], [], 0.0, 0.0, 0.0, 0.0, 0.0
+    def loop_play(part):
+        return sequential(gym_env, actor, part)
+
+    def torchrl_play(part):  # TorchRL's env.rollout with the TensorDict module, in this process
+        return [(e.success, e.steps) for e in collect_episodes(gym_env, policy, part, workers=1, frames=False)]
+
+    paths = ("loop", "coll", "alone", "alone_torchrl")
+    out = {p: [] for p in paths}
+    wall, cpu = dict.fromkeys(paths, 0.0), dict.fromkeys(paths, 0.0)
     for r in range(args.rounds):
         part = seeds[r * len(seeds) // args.rounds:(r + 1) * len(seeds) // args.rounds]
-        for path in (("loop", "coll", "alone") if r % 2 == 0 else ("alone", "coll", "loop")):
+        for path in (paths if r % 2 == 0 else paths[::-1]):
             t0, c0 = time.perf_counter(), os.times()
             if path == "loop":
-                loop += sequential(gym_env, actor, part)
-                t_loop += time.perf_counter() - t0
-                cpu_loop += _cpu(c0, os.times())
+                out[path] += loop_play(part)
             elif path == "alone":
-                alone += independent(gym_env, actor, part, args.workers)
-                t_alone += time.perf_counter() - t0
+                out[path] += independent(loop_play, part, args.workers)
+            elif path == "alone_torchrl":
+                out[path] += independent(torchrl_play, part, args.workers)
             else:
-                collected += collect_episodes(env, policy, part, workers=args.workers, frames=False)
-                t_coll += time.perf_counter() - t0
-                cpu_coll += _cpu(c0, os.times())
+                out[path] += collect_episodes(env, policy, part, workers=args.workers, frames=False)
+            wall[path] += time.perf_counter() - t0
+            cpu[path] += _cpu(c0, os.times())
+    loop, collected, alone = out["loop"], out["coll"], out["alone"]
+    t_loop, t_coll, t_alone, t_alone_trl = wall["loop"], wall["coll"], wall["alone"], wall["alone_torchrl"]
 
     same = [(e.success, e.steps) == ref for e, ref in zip(collected, loop, strict=True)]
     steps = sum(n for _, n in loop)
@@ -117,9 +128,14 @@ def main() -> None:
               "independent_s": round(t_alone, 1), "machine_ratio": round(t_loop / t_alone, 2),
               "collectors_vs_machine": round(t_alone / t_coll, 2),
               "same_independent": [tuple(x) for x in alone] == loop,
+              # W forked processes each running TorchRL's env.rollout with the module: the collectors without
+              # their workers' machinery (batches, queues, weight sync), to tell where the collectors' cost lies
+              "independent_torchrl_s": round(t_alone_trl, 1), "independent_torchrl_ratio": round(t_loop / t_alone_trl, 2),
+              "same_independent_torchrl": [tuple(x) for x in out["alone_torchrl"]] == loop,
+              "independent_cpu_s": round(cpu["alone"], 1), "independent_torchrl_cpu_s": round(cpu["alone_torchrl"], 1),
               # CPU seconds this process and its workers used: on a machine other jobs share, wall time shows
               # the cores we got, CPU time what the work cost
-              "sequential_cpu_s": round(cpu_loop, 1), "collectors_cpu_s": round(cpu_coll, 1),
+              "sequential_cpu_s": round(cpu["loop"], 1), "collectors_cpu_s": round(cpu["coll"], 1),
               "successes_sequential": sum(s for s, _ in loop), "successes_collectors": sum(e.success for e in collected),
               "same_per_seed": all(same), "differing_seeds": [s for s, ok in zip(seeds, same) if not ok],
               "load_average": [round(x, 2) for x in os.getloadavg()]}
