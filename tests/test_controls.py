@@ -184,7 +184,7 @@ def test_controls_in_a_multirun(pretrained, tmp_path):  # noqa: F811
 def test_dagger_ceiling_relabels_the_failed_states_with_the_expert(pretrained, tmp_path):  # noqa: F811
     """method=dagger: the scripted expert's chunk at every failed state DGAC would repair goes to D_repair, and the
     policy is re-extracted by plain BC on D_succ and those windows; no f / V work."""
-    from dgacrl.improve.iteration import failed_frames
+    from dgacrl.improve.iteration import expert_repairs, failed_frames, repair_failed_states
     from dgacrl.improve.oracle import expert_corrections
     from dgacrl.improve.run_setup import run_env
 
@@ -204,6 +204,14 @@ def test_dagger_ceiling_relabels_the_failed_states_with_the_expert(pretrained, t
         all_set = EpisodeWindows(store.episodes("success", require=True) + store.episodes("fail"),
                                  info["window"], info["vocab"])
         rep = store.repairs()
+        # an iteration without failed states leaves no stale D_repair behind (DGAC's repair and the expert's)
+        only_succ = EpisodeWindows(store.episodes("success", require=True), info["window"], info["vocab"])
+        for repair in (lambda: expert_repairs(cfg, only_succ, store, info),
+                       lambda: repair_failed_states(cfg, get_method("dgac"), load_bundle(out / "bc" / "models.pt")[0],
+                                                    only_succ, store, info)):
+            store.add_repairs(rep, save=False)
+            relabels, stats = repair()
+            assert stats["failed_states"] == 0 and len(relabels["index"]) == 0 and store.counts()["repair"] == 0
     finally:
         store.close()
     failed = failed_frames(all_set, cfg.profile.repair_stride)

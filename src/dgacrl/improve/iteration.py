@@ -95,6 +95,8 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     empty = {"index": failed[:0], "action_chunk": torch.zeros(0), "repaired": torch.zeros(0, dtype=torch.bool),
              "value_gain": torch.zeros(0)}
     if len(failed) == 0:
+        if store is not None:  # no repairs this iteration: the previous iteration's D_repair must not stay
+            store.clear_repairs()
         return empty, {"failed_states": 0, "recoverable": 0, "repaired": 0, "seconds": 0.0,
                        "scorer": cfg.dgac.scorer, "scored_states": 0}
     d = cfg.dgac
@@ -188,7 +190,9 @@ def expert_repairs(cfg, all_set: EpisodeWindows, store, info: dict) -> tuple[dic
         relabels, oracle = expert_corrections(env, all_set, failed, to_end=False, resume="state")
     finally:
         env.close()
-    if store is not None and len(failed):
+    if store is not None and not len(failed):
+        store.clear_repairs()  # no repairs this iteration: the previous iteration's D_repair must not stay
+    elif store is not None:
         td = all_set.__getitems__(failed)
         n = len(failed)
         td[keys.ORIGINAL_ACTION] = td[keys.ACTION_CHUNK].clone()
