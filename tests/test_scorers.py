@@ -147,6 +147,8 @@ def test_bad_scorer_settings(failed, tmp_path):
     cart = gym.make("CartPole-v1")
     with pytest.raises(ValueError, match="dgac.scorer=rollout restores failed states .* CartPoleEnv has no snapshot"):
         check_can_snapshot(cart, "rollout")
+    with pytest.raises(ValueError, match="method=dagger restores failed states .*; choose another method"):
+        check_can_snapshot(cart, who="method=dagger", instead="choose another method")
     models, info, env, windows = failed
     with pytest.raises(ValueError, match="has no snapshot"):
         SimulatorScorer("simulator", cart, windows, models["value"], 0)

@@ -538,7 +538,10 @@ def run_improve(cfg: ImproveConfig) -> dict:
 
         env = run_env(cfg, None)
         try:
-            check_can_snapshot(env, "expert (method=dagger)" if expert else cfg.dgac.scorer)
+            if expert:
+                check_can_snapshot(env, who="method=dagger", instead="choose another method")
+            else:
+                check_can_snapshot(env, cfg.dgac.scorer)
         finally:
             env.close()
     out = Path(cfg.out)

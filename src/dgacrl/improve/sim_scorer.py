@@ -50,13 +50,14 @@ def check_scorer(name: str) -> str:
     return name
 
 
-def check_can_snapshot(env, scorer: str = "simulator") -> None:
-    """``ValueError`` unless ``env`` (a gymnasium env) can ``snapshot()`` / ``restore()`` its state."""
+def check_can_snapshot(env, scorer: str = "simulator", who: str | None = None, instead: str | None = None) -> None:
+    """``ValueError`` unless ``env`` (a gymnasium env) can ``snapshot()`` / ``restore()`` its state. The message
+    names ``who`` restores states (default ``dgac.scorer=<scorer>``) and what to use ``instead``."""
     base = getattr(env, "unwrapped", env)
     if not (callable(getattr(base, "snapshot", None)) and callable(getattr(base, "restore", None))):
-        raise ValueError(f"dgac.scorer={scorer} restores failed states in the simulator, but the env "
+        raise ValueError(f"{who or f'dgac.scorer={scorer}'} restores failed states in the simulator, but the env "
                          f"{type(base).__name__} has no snapshot()/restore() (only simulated envs, "
-                         "ManipulationEnv, do); use dgac.scorer=learned.")
+                         f"ManipulationEnv, do); {instead or 'use dgac.scorer=learned'}.")
 
 
 class ReplayDivergence(RuntimeError):
