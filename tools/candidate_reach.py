@@ -73,15 +73,14 @@ class StateProfile:
         return "\n".join(rows)
 
 
-def state_profile(all_set, failed, reference, td, expert, choices: dict) -> StateProfile:
-    """``StateProfile`` of failed states ``td [B]`` (global ``failed [B]``), the expert's chunks ``[B, H, 20]``
-    and each retrieval's chosen bank rows ``choices[name] [B]`` (rows of ``reference``; -1: none)."""
+def state_profile(all_set, reference, td, expert, choices: dict) -> StateProfile:
+    """``StateProfile`` of failed states ``td [B]``, the expert's chunks ``[B, H, 20]`` and each retrieval's chosen
+    bank rows ``choices[name] [B]`` (rows of the global window indices ``reference``; -1: none)."""
+    from dgacrl.dgac.frame import hand_object_distance
     from dgacrl.geometry import CLOSURE, POS
-    from dgacrl.world_state import TOKEN_POSITION, object_token_mask
 
     hand = td[keys.WRIST][:, POS].float()
-    obj = object_token_mask(td[keys.TOKENS], td[keys.TOKEN_MASK])
-    gap = (td[keys.TOKENS][..., TOKEN_POSITION].float() - hand[:, None]).norm(dim=-1).masked_fill(~obj, float("inf"))
+    gap = hand_object_distance(td)
     step = all_set.frame_step[reference].float()
     picked = {name: j[j >= 0] for name, j in choices.items()}
     return StateProfile(
@@ -204,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         moved = ref_tr.reference_chunk(td[i : i + 1].expand(M), torch.arange(M))
         oracle[i] = chunk_distance(moved, expert[i : i + 1].expand(M, -1, -1)).argmin()
     choices["oracle: the frame nearest the expert's chunk"] = oracle
-    profile = state_profile(all_set, failed, reference, td, expert, choices)
+    profile = state_profile(all_set, reference, td, expert, choices)
     print("What the failed states are and where their best references lie:\n" + profile.text(), flush=True)
     # one reference per candidate: the N most similar successful frames (similarity alone), each giving its moved
     # chunk (V2) and the policy's chunk under its context (w = 1); V(f(o, a)) picks among the N as DGAC would

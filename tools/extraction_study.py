@@ -92,12 +92,11 @@ def branch_losses(policy, windows, groups: dict, n: int = 512, draws: int = 4, s
 
 
 def rollout_frames(all_set, stride: int) -> torch.Tensor:
-    """Global indices ``[F]`` of every ``stride``-th frame of the iteration's rollouts (every episode that is not a
-    demo, successful or not), without terminal frames: ``--oracle-episodes rollouts`` (full DAgger)."""
-    step = all_set.frame_step
-    last = step == all_set.ep_len[all_set.frame_episode] - 1
-    demo = torch.tensor([m.get("source") == "demo" for m in all_set.metas])[all_set.frame_episode]
-    return torch.nonzero(~demo & ~last & (step % stride == 0)).squeeze(-1)
+    """``iteration.stride_frames`` of the iteration's rollouts (every episode that is not a demo, successful or
+    not): the states of ``--oracle-episodes rollouts`` (full DAgger)."""
+    from dgacrl.improve.iteration import stride_frames
+
+    return stride_frames(all_set, stride, torch.tensor([m.get("source") != "demo" for m in all_set.metas]))
 
 
 def main(argv=None) -> int:

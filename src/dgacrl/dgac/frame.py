@@ -62,6 +62,14 @@ def reference_delta(wrist_t: Tensor, wrist_ref: Tensor) -> Tensor:
     return hand0_position(wrist_t).float() - hand0_position(wrist_ref).float()
 
 
+def hand_object_distance(td: TensorDictBase) -> Tensor:
+    """``[B, Lz]``: the distance (m) of hand 0 (``wrist_state``) to each real object token of ``td [B]``
+    (``tokens``, ``token_mask``); ``inf`` for the other tokens."""
+    obj = object_token_mask(td[keys.TOKENS], td[keys.TOKEN_MASK])
+    pos = td[keys.TOKENS][..., TOKEN_POSITION].float()
+    return (pos - hand0_position(td[keys.WRIST]).float()[:, None]).norm(dim=-1).masked_fill(~obj, float("inf"))
+
+
 def object_delta(td: TensorDictBase, ref: TensorDictBase) -> Tensor:
     """``delta [B, 3] = x_k(o_t) - x_k(o~_t)``: the translation that puts the reference's object ``k`` on the failed
     state's, with ``k`` the real object token of ``td`` (failed states ``[B]``: ``tokens``, ``token_mask``,
@@ -70,8 +78,7 @@ def object_delta(td: TensorDictBase, ref: TensorDictBase) -> Tensor:
     obj_t = object_token_mask(td[keys.TOKENS], td[keys.TOKEN_MASK])
     obj_r = object_token_mask(ref[keys.TOKENS], ref[keys.TOKEN_MASK])
     pos_t, pos_r = td[keys.TOKENS][..., TOKEN_POSITION].float(), ref[keys.TOKENS][..., TOKEN_POSITION].float()
-    reach = (pos_t - hand0_position(td[keys.WRIST]).float()[:, None]).norm(dim=-1).masked_fill(~obj_t, float("inf"))
-    k = reach.argmin(dim=1)
+    k = hand_object_distance(td).argmin(dim=1)
     rows = torch.arange(len(k), device=k.device)
     ok = obj_t[rows, k] & obj_r[rows, k]
     delta = pos_t[rows, k] - pos_r[rows, k]

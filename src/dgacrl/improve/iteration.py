@@ -66,12 +66,17 @@ def finetune_dynamics_value(cfg, models, info, all_set: EpisodeWindows, out: Pat
         trainer_settings(cfg), seed=cfg.seed)
 
 
-def failed_frames(all_set: EpisodeWindows, stride: int) -> torch.Tensor:
-    """Global indices ``[F]`` of every ``stride``-th frame of the failed episodes of ``all_set``, without their
-    terminal frames (a terminal frame's chunk is never played): the states DGAC repairs."""
+def stride_frames(all_set: EpisodeWindows, stride: int, episodes: torch.Tensor) -> torch.Tensor:
+    """Global indices ``[F]`` of every ``stride``-th frame of the episodes selected by ``episodes [E]`` (bool per
+    episode of ``all_set``), without their terminal frames (a terminal frame's chunk is never played)."""
     step = all_set.frame_step
     last = step == all_set.ep_len[all_set.frame_episode] - 1
-    return torch.nonzero(~all_set.ep_success[all_set.frame_episode] & ~last & (step % stride == 0)).squeeze(-1)
+    return torch.nonzero(episodes[all_set.frame_episode] & ~last & (step % stride == 0)).squeeze(-1)
+
+
+def failed_frames(all_set: EpisodeWindows, stride: int) -> torch.Tensor:
+    """``stride_frames`` of the failed episodes of ``all_set``: the states DGAC repairs."""
+    return stride_frames(all_set, stride, ~all_set.ep_success)
 
 
 def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, store, info: dict | None = None,
@@ -308,7 +313,7 @@ def extraction_windows(method: Method, all_set: EpisodeWindows, repaired: torch.
     if method.data == "success":
         return torch.nonzero(succ).squeeze(-1)
     if method.data == "repair":
-        return torch.nonzero(succ | (torch.zeros_like(succ) if repaired is None else repaired)).squeeze(-1)
+        return torch.nonzero(succ if repaired is None else succ | repaired).squeeze(-1)
     return torch.arange(len(all_set))
 
 
