@@ -178,6 +178,20 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     d = res["oracle_distance"]
     assert d["repaired_states"] == res["repair"]["corrected"] and d["repair_to_expert_cm"] < 1e-4  # its own chunks
     assert d["own_to_expert_all_cm"] >= 0
+    # how exact must a correction be: the expert's chunks moved by 2 cm are 2 cm from the expert's
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "expert",
+                       "--oracle-resume", "state", "--oracle-stride", "3", "--oracle-offset", "2", "--compare-oracle",
+                       "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["offset_cm"] == 2 and res["oracle_distance"]["repair_to_expert_cm"] == pytest.approx(2, abs=1e-3)
+    # the best correction the reference bank holds: the successful frame whose moved chunk is nearest the expert's
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "reference",
+                       "--oracle-resume", "state", "--oracle-stride", "3", "--compare-oracle", "--episodes", "1",
+                       "--steps", "2", "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    assert res["repair"]["oracle"] == "reference" and res["oracle_distance"]["repair_to_expert_cm"] >= 0
+    with pytest.raises(SystemExit, match="--oracle-resume state"):
+        study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "reference", "--episodes", "1"])
     # full DAgger: the expert at every 3rd frame of every rollout, successful ones too, never at a demo's frame
     import torch
 
@@ -199,12 +213,30 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert res["repair"]["episodes"] == "rollouts" and res["repair"]["states"] == len(frames)
     with pytest.raises(ValueError, match="unknown variant"):
         study.parse_variants("start,oracle")
+    # the reference oracle is the nearest of every successful frame's moved chunk
+    from dgacrl import keys
+    from dgacrl.dgac import DGACConfig, DGACTransform
+    from dgacrl.improve.oracle import chunk_pose_distance
+
+    cfg, models, *_ = load_iteration(out, 1)
+    states = failed_frames(win, 3)[:2]
+    target = win.__getitems__(states)[keys.ACTION_CHUNK] + 0.05  # any chunks stand in for the expert's
+    best = study.nearest_reference_chunks(cfg, models, win, states, target, "object")
+    bank = torch.nonzero(win.ep_success[win.frame_episode]).squeeze(-1)
+    tr = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig.from_schema(
+        cfg.dgac, reference_frame="object", candidate_source="references")).set_reference(win.__getitems__(bank))
+    for i, s in enumerate(states.tolist()):
+        moved = tr.reference_chunk(win.__getitems__([s] * len(bank)), torch.arange(len(bank)))
+        gaps = chunk_pose_distance(moved, target[i : i + 1].expand(len(bank), -1, -1))
+        assert float(chunk_pose_distance(best[i : i + 1], target[i : i + 1])) == pytest.approx(float(gaps.min()),
+                                                                                            abs=1e-6)
     # tools/candidate_reach.py: how near DGAC's candidates and its retrieved references come to the expert's chunk
     import tools.candidate_reach as reach
 
     assert reach.main([str(out), "--iteration", "1", "--candidates", "3", "--frames", "failed,object", "--w",
-                       "0.1:1", "--top-k", "2,all", "--json", str(table)]) == 0
+                       "0.1:1", "--top-k", "2,all", "--before", "1000", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
+    assert res["before"] == 1000 and res["failed_states"] == len(failed_frames(win, cfg.profile.repair_stride))
     assert res["failed_states"] >= 1 and res["bank"] >= 1 and res["retrieval_frame"] == "object"
     assert [r["source"].split(",")[1].strip() for r in res["candidates"][:2]] == ["reference_frame=failed",
                                                                                   "reference_frame=object"]

@@ -20,7 +20,7 @@ If the nearest of N is as far as the failing chunk, no scorer can make DGAC's re
 reference is near and the retrieved one far, retrieval is what limits the candidates.
 
     python tools/candidate_reach.py RUN --iteration 1 [--candidates 16] [--frames failed,object] \
-        [--w 0.1:1,1:1] [--top-k 8,128,all] [--json OUT.json]
+        [--w 0.1:1,1:1] [--top-k 8,128,all] [--before STEP] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", default="failed,object", help="reference frames of table 1 (dgac.reference_frame)")
     ap.add_argument("--w", default="0.1:1,1:1", help="composition-weight ranges LOW:HIGH of table 1 (paper 0.1:1)")
     ap.add_argument("--top-k", default="8,128,all", help="value top-k of table 2's retrievals; all: similarity alone")
+    ap.add_argument("--before", type=int, default=None,
+                    help="only the failed states before this step of their episode (e.g. 30: the approach and the "
+                         "grasp, before a missed grasp is carried on)")
     ap.add_argument("--set", action="append", default=[], help="dgac.* overrides, key=value (e.g. dgac.value=adapted)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -143,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg.validate()
     all_set = EpisodeWindows(succ + fail, replace(info["window"], indicator=1), info["vocab"])
     failed = failed_frames(all_set, cfg.profile.repair_stride)
+    if args.before is not None:
+        failed = failed[all_set.frame_step[failed] < args.before]
     reference = torch.nonzero(all_set.ep_success[all_set.frame_episode]).squeeze(-1)
     if len(failed) == 0 or len(reference) == 0:
         raise SystemExit(f"{run} iteration {k} has {len(failed)} failed states and {len(reference)} successful "
@@ -251,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| reference | its moved chunk (V2) | the policy under it (w = 1) | moved chunk < 3 cm |\n|---|---|---|---|")
     for r in retrieval:
         print(r.line())
-    result = {"run": str(run), "iteration": k, "failed_states": B, "bank": M, "profile": asdict(profile),
+    result = {"run": str(run), "iteration": k, "before": args.before, "failed_states": B, "bank": M, "profile": asdict(profile),
               "own_cm": 100 * float(own.mean()), "own_within_3cm": float((own < 0.03).float().mean()),
               "candidates": [asdict(r) for r in candidates], "retrieval_frame": frame,
               "retrieval": [asdict(r) for r in retrieval], "seconds": time.perf_counter() - t0}

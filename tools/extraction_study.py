@@ -99,6 +99,42 @@ def rollout_frames(all_set, stride: int) -> torch.Tensor:
     return stride_frames(all_set, stride, torch.tensor([m.get("source") != "demo" for m in all_set.metas]))
 
 
+def offset_chunks(chunks: torch.Tensor, metres: float, seed: int = 0) -> torch.Tensor:
+    """``--oracle-offset``: chunks ``[B, H, 20]`` with every hand's commanded positions moved by ``metres`` in a random
+    direction per chunk (``geometry`` layout: hand ``k`` at ``[10k : 10k + 3]``); rotations and closures kept."""
+    d = torch.randn(chunks.shape[0], 3, generator=torch.Generator().manual_seed(seed))
+    d = metres * d / d.norm(dim=-1, keepdim=True)
+    out = chunks.clone()
+    out[..., 0:3] += d[:, None].to(out.dtype)
+    out[..., 10:13] += d[:, None].to(out.dtype)
+    return out
+
+
+def nearest_reference_chunks(cfg, models, all_set, states, expert, frame: str = "object") -> torch.Tensor:
+    """``--oracle reference``: for failed states ``states [B]`` with the expert's chunks ``expert [B, H, 20]``, the chunk
+    of the successful frame of ``all_set`` whose chunk, moved onto the state (``DGACTransform.reference_chunk`` in
+    ``frame``, a ``dgac.reference_frame``), is nearest the expert's in position, rotation and closure
+    (``oracle.chunk_pose_distance``) -> ``[B, H, 20]``."""
+    from dgacrl.dgac import DGACConfig, DGACTransform
+    from dgacrl.improve.oracle import chunk_distance, chunk_pose_distance
+
+    bank = torch.nonzero(all_set.ep_success[all_set.frame_episode]).squeeze(-1)
+    tr = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig.from_schema(
+        cfg.dgac, seed=cfg.seed, reference_frame=frame, candidate_source="references",
+    )).set_reference(all_set.__getitems__(bank))
+    td, m = all_set.__getitems__(states), len(bank)
+    out = torch.empty_like(expert)
+    for i in range(len(states)):
+        moved = tr.reference_chunk(td[i : i + 1].expand(m), torch.arange(m))
+        out[i] = moved[chunk_pose_distance(moved, expert[i : i + 1].expand(m, -1, -1)).argmin()]
+    from dgacrl.geometry import HAND_DIM, pose_distance
+
+    angle = pose_distance(out[..., :HAND_DIM], expert[..., :HAND_DIM])[1].mean()
+    print(f"reference oracle: the nearest moved chunk is {100 * float(chunk_distance(out, expert).mean()):.1f} cm and "
+          f"{float(angle.rad2deg()):.1f} deg from the expert's on average ({frame} frame, bank {m} frames)", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     from dgacrl.data.windows import EpisodeWindows, LabeledWindows
     from dgacrl.improve.iteration import (crossfit_values, dgac_inputs, extraction_labels, failed_frames,
@@ -137,13 +173,20 @@ def main(argv=None) -> int:
     ap.add_argument("--repair-method", default="dgac",
                     help="the method whose selection redoes DGAC (dgac, or an ablation v2-v5: v2 copies the retrieved "
                          "reference's chunk)")
-    ap.add_argument("--oracle", default=None, choices=("expert", "expert-recovered"),
+    ap.add_argument("--oracle", default=None, choices=("expert", "expert-recovered", "reference"),
                     help="replace the repairs by the scripted expert's chunk at the same failed states (the DAgger "
                          "ceiling of DGAC's relabeling, improve/oracle.py); expert-recovered keeps only the states "
-                         "from which the expert still succeeds within the episode's budget")
+                         "from which the expert still succeeds within the episode's budget; reference: the chunk of "
+                         "the successful frame whose chunk, moved onto the failed state (dgac.reference_frame), is "
+                         "nearest the expert's (resume=state): the best correction the reference bank holds"),
     ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
                     help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
                          "in at such a state (improve/oracle.resume_expert)")
+    ap.add_argument("--oracle-frame", default="object", choices=("object", "failed"),
+                    help="the frame --oracle reference moves the bank's chunks into (dgac.reference_frame)")
+    ap.add_argument("--oracle-offset", type=float, default=0.0,
+                    help="move the oracle's chunks by this many cm (a random direction per state, the same over the "
+                         "chunk, both hands): how exact must a correction be to be worth the expert's?")
     ap.add_argument("--oracle-stride", type=int, default=None,
                     help="give the oracle's chunks to every K-th frame of the failed episodes (default: the states "
                          "DGAC processed, every repair_stride-th)")
@@ -166,6 +209,11 @@ def main(argv=None) -> int:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     variants = parse_variants(args.variants)
+    if args.oracle == "reference" and args.oracle_resume != "state":
+        raise SystemExit("--oracle reference compares with the expert resumed as the demos would be: "
+                         "add --oracle-resume state.")
+    if args.oracle_offset and args.oracle is None:
+        raise SystemExit("--oracle-offset moves the oracle's chunks: add --oracle expert (or reference).")
     policy_overrides = parse_assignments(args.policy_set)
     if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
@@ -243,23 +291,32 @@ def main(argv=None) -> int:
         finally:
             env.close()
 
+    expert_chunks = None  # the expert's chunks (resumed as the demos would be) where the oracle asked for them
     if args.oracle is not None:
         if args.oracle_episodes == "rollouts":
             states = rollout_frames(all_set, args.oracle_stride or cfg.profile.repair_stride)
         else:
             states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
         relabels, oracle_stats = expert_at(states, resume=args.oracle_resume)
+        if args.oracle_resume == "state":
+            expert_chunks = relabels["action_chunk"]
+        if args.oracle == "reference":
+            relabels["action_chunk"] = nearest_reference_chunks(cfg, models, all_set, states,
+                                                                relabels["action_chunk"], args.oracle_frame)
         if args.oracle == "expert-recovered":
             relabels["repaired"] = relabels["repaired"] & relabels["recovered"]
+        if args.oracle_offset:
+            relabels["action_chunk"] = offset_chunks(relabels["action_chunk"], args.oracle_offset / 100, cfg.seed)
         if args.oracle_before is not None:
             relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.oracle_before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume, "episodes": args.oracle_episodes,
+                        "offset_cm": args.oracle_offset,
                         "before": args.oracle_before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
     oracle_distance = None
     if args.compare_oracle and len(relabels["index"]):
         # the expert resumed as the demos would be; the oracle's own chunks when it just made them that way
-        expert = relabels["action_chunk"] if args.oracle is not None and args.oracle_resume == "state" else \
+        expert = expert_chunks if expert_chunks is not None else \
             expert_at(relabels["index"], to_end=False, resume="state")[0]["action_chunk"]
         own = all_set.__getitems__(relabels["index"])[keys.ACTION_CHUNK]
         rep = relabels["repaired"]

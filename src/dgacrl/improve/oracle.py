@@ -56,6 +56,22 @@ def chunk_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a[..., 0:3] - b[..., 0:3]).norm(dim=-1).mean(-1)
 
 
+#: ``chunk_pose_distance``'s exchange rates: metres per radian of hand rotation and per unit of closure
+METRES_PER_RADIAN = 0.05
+METRES_PER_CLOSURE = 0.05
+
+
+def chunk_pose_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a, b [R, H, 20] -> [R]`` (m): ``chunk_distance`` plus hand 0's mean geodesic rotation angle and mean
+    closure gap over the chunk, at ``METRES_PER_RADIAN`` and ``METRES_PER_CLOSURE`` (1 rad or a full closure
+    count as 5 cm): two chunks at the same positions that turn or close the hand differently are not the same."""
+    from dgacrl.geometry import CLOSURE, HAND_DIM, pose_distance
+
+    _, angle = pose_distance(a[..., :HAND_DIM], b[..., :HAND_DIM])
+    closure = (a[..., CLOSURE] - b[..., CLOSURE]).abs()
+    return chunk_distance(a, b) + METRES_PER_RADIAN * angle.mean(-1) + METRES_PER_CLOSURE * closure.mean(-1)
+
+
 def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "subgoal"):
     """The task's scripted expert (noise 0) set to the phase that ``RESUME_PHASE`` gives ``subgoal``; with
     ``resume="state"`` (needs ``obs``) a hand already above the object (``DESCEND_RADIUS``) descends."""
