@@ -377,3 +377,22 @@ def test_dgac_value_adapted_swaps_in_the_bc_stages_v(pretrained, tmp_path):
     cfg.dgac.value = "start"
     with pytest.raises(ValueError, match="unknown dgac.value='start'"):
         cfg.validate()
+
+
+def test_bench_rollouts_call_profile_counts_a_plays_calls_and_steps():
+    """tools/bench_rollouts.call_profile: the steps a play returns, its Python calls and their time, with the
+    TorchRL/TensorDict and linear-layer shares no larger than the whole."""
+    import torch
+
+    from tools.bench_rollouts import call_profile
+
+    layer = torch.nn.Linear(4, 4)
+
+    def play(seeds):
+        for _ in seeds:
+            layer(torch.zeros(1, 4))
+        return [(True, 3) for _ in seeds]
+
+    res = call_profile(play, [1, 2])
+    assert res["steps"] == 6 and res["calls"] >= 2 and res["calls_per_step"] == round(res["calls"] / 6)
+    assert 0 <= res["torchrl_tensordict_s"] <= res["profiled_s"] and 0 <= res["linear_s"] <= res["profiled_s"]

@@ -8,7 +8,7 @@ forked copies of TorchRL's in-process ``env.rollout`` with the module (``indepen
 collectors' path without its workers' machinery. The seeds run in ``--rounds`` consecutive parts, the paths in
 turn (forward, then backward, ...), so a load that comes and goes on a shared machine weighs on all alike.
 
-    python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --rounds 1]
+    python tools/bench_rollouts.py BUNDLE [--task box --robot franka --episodes 50 --workers 2 --rounds 1] [--profile 6]
 
 ``BUNDLE``: a ``models.pt`` of ``dgacrl improve`` (e.g. ``RUN/final_policy.pt``) or ``dgacrl pretrain``.
 """
@@ -63,6 +63,26 @@ def _cpu(a, b) -> float:
         (b.children_system - a.children_system)
 
 
+def call_profile(play, seeds: list[int]) -> dict:
+    """``play(seeds)`` under ``cProfile`` in this process: its Python function calls, their time, the time spent in
+    the functions of TorchRL and TensorDict themselves (``tottime``, their own code only) and in ``torch.nn`` linear
+    layers (the policy's work, the same on both paths) -> a dict of seconds and counts."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    steps = sum(n for _, n in play(seeds))
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (primitive calls, calls, tottime, cumtime, callers)
+    own = sum(v[2] for (f, _, _), v in stats.items() if "/torchrl/" in f or "/tensordict/" in f)
+    linear = sum(v[2] for (_, _, name), v in stats.items() if name == "<built-in method torch._C._nn.linear>")
+    return {"steps": steps, "calls": sum(v[1] for v in stats.values()),
+            "calls_per_step": round(sum(v[1] for v in stats.values()) / max(steps, 1)),
+            "profiled_s": round(sum(v[2] for v in stats.values()), 2), "torchrl_tensordict_s": round(own, 2),
+            "linear_s": round(linear, 2)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("bundle")
@@ -73,6 +93,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--guidance", type=float, default=None, help="CFG weight (default: the bundle's, else 1)")
+    ap.add_argument("--profile", type=int, default=0,
+                    help="also profile this many episodes of the loop and of TorchRL's env.rollout in this process "
+                         "(call_profile: Python calls per step, time in TorchRL/TensorDict's own code)")
     args = ap.parse_args()
 
     import torch
@@ -99,6 +122,8 @@ def main() -> None:
     def torchrl_play(part):  # TorchRL's env.rollout with the TensorDict module, in this process
         return [(e.success, e.steps) for e in collect_episodes(gym_env, policy, part, workers=1, frames=False)]
 
+    profile = {} if not args.profile else {
+        "loop": call_profile(loop_play, seeds[:args.profile]), "torchrl": call_profile(torchrl_play, seeds[:args.profile])}
     paths = ("loop", "coll", "alone", "alone_torchrl")
     out = {p: [] for p in paths}
     wall, cpu = dict.fromkeys(paths, 0.0), dict.fromkeys(paths, 0.0)
@@ -138,7 +163,7 @@ def main() -> None:
               "sequential_cpu_s": round(cpu["loop"], 1), "collectors_cpu_s": round(cpu["coll"], 1),
               "successes_sequential": sum(s for s, _ in loop), "successes_collectors": sum(e.success for e in collected),
               "same_per_seed": all(same), "differing_seeds": [s for s, ok in zip(seeds, same) if not ok],
-              "load_average": [round(x, 2) for x in os.getloadavg()]}
+              "load_average": [round(x, 2) for x in os.getloadavg()], **({"profile": profile} if profile else {})}
     print(json.dumps(result, indent=1))
 
 
