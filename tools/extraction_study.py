@@ -25,6 +25,11 @@ disjoint from training and from the evaluation seeds the results tables use):
 or the simulation-only ``simulator`` / ``rollout`` ceilings, docs/improvement.md) and the ``--set dgac.*=...``
 overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own store and labels are not touched.
 
+``--oracle expert`` replaces the repairs by the scripted expert's chunk at the same states (the DAgger ceiling of
+DGAC's relabeling; ``--oracle-offset CM`` moves it by CM: how exact must a correction be?), ``--oracle reference``
+by the chunk of the successful frame whose moved chunk is nearest the expert's in position, rotation and closure
+(the best correction the reference bank holds); ``--oracle-before STEP`` keeps only the states before STEP.
+
 ``--extra-rollouts N`` adds N more rollouts of the iteration's policy (on the next training seeds of the iteration,
 after the run's own ``rollouts_per_iter``) to its data, in memory: what would more of the loop's own data be worth?
 It needs variants that do not read the run's stored repairs (``start``, ``bc_demos``, ``filtered``, ``bc_all``,
