@@ -183,7 +183,8 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                        "--oracle-resume", "state", "--oracle-stride", "3", "--oracle-offset", "2", "--compare-oracle",
                        "--episodes", "1", "--steps", "2", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
-    assert res["repair"]["offset_cm"] == 2 and res["oracle_distance"]["repair_to_expert_cm"] == pytest.approx(2, abs=1e-3)
+    assert res["repair"]["offset_cm"] == 2
+    assert res["oracle_distance"]["repair_to_expert_cm"] == pytest.approx(2, abs=1e-3)
     # the best correction the reference bank holds: the successful frame whose moved chunk is nearest the expert's
     assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "reference",
                        "--oracle-resume", "state", "--oracle-stride", "3", "--compare-oracle", "--episodes", "1",
@@ -237,6 +238,7 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                        "0.1:1", "--top-k", "2,all", "--before", "1000", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
     assert res["before"] == 1000 and res["failed_states"] == len(failed_frames(win, cfg.profile.repair_stride))
+    assert res["distance"] == "position"
     assert res["failed_states"] >= 1 and res["bank"] >= 1 and res["retrieval_frame"] == "object"
     assert [r["source"].split(",")[1].strip() for r in res["candidates"][:2]] == ["reference_frame=failed",
                                                                                   "reference_frame=object"]
@@ -250,6 +252,11 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert 0 <= prof["closed_hand"] <= 1 and prof["hand_object_cm"] >= 0 and prof["expert_travel_cm"] >= 0
     assert set(prof["reference_step"]) == {r["source"] for r in res["retrieval"]}
     assert all(0 <= v <= 1 for v in prof["reference_early"].values())
+    # the pose distance adds the rotation and the closure: no candidate is nearer by it than by position
+    assert reach.main([str(out), "--iteration", "1", "--candidates", "2", "--frames", "object", "--w", "1:1",
+                       "--top-k", "all", "--distance", "pose", "--json", str(table)]) == 0
+    pose = json.loads(table.read_text())
+    assert pose["distance"] == "pose" and pose["own_cm"] >= res["own_cm"] - 1e-4
     # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
     store_files = sorted(p.name for p in (out / "store").rglob("*"))
     assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",

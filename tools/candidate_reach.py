@@ -4,7 +4,8 @@ DGAC can only select what it generates. This tool asks, at the failed states of 
 ``repair_stride``-th frame of its failed episodes, DGAC's states), how far its candidates lie from the chunk the
 scripted expert gives there (``improve/oracle.py``, resumed as the demos would be: an analysis tool of
 simulation, nothing in the loop asks an expert). Distances are ``oracle.chunk_distance``: the mean over the chunk
-of hand 0's commanded positions (cm). Two tables:
+of hand 0's commanded positions (cm); ``--distance pose`` adds the rotation and the closure
+(``oracle.chunk_pose_distance``: a chunk at the right place that turns or closes the hand wrongly is far). Two tables:
 
 1. **DGAC's candidates** (Eq. comp_fm, the run's DGAC settings with the gate open, ``--candidates`` per state, per
    ``--frames`` reference frame and ``--w`` range of the composition weight): the mean over the N candidates, the
@@ -20,7 +21,7 @@ If the nearest of N is as far as the failing chunk, no scorer can make DGAC's re
 reference is near and the retrieved one far, retrieval is what limits the candidates.
 
     python tools/candidate_reach.py RUN --iteration 1 [--candidates 16] [--frames failed,object] \
-        [--w 0.1:1,1:1] [--top-k 8,128,all] [--before STEP] [--json OUT.json]
+        [--w 0.1:1,1:1] [--top-k 8,128,all] [--before STEP] [--distance position|pose] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     from dgacrl.eval.probe import load_iteration
     from dgacrl.improve.iteration import dgac_inputs, failed_frames
     from dgacrl.improve.loop import read_run
-    from dgacrl.improve.oracle import chunk_distance, expert_corrections
+    from dgacrl.improve.oracle import DISTANCES, expert_corrections
     from dgacrl.improve.run_setup import run_env
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -127,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", default="failed,object", help="reference frames of table 1 (dgac.reference_frame)")
     ap.add_argument("--w", default="0.1:1,1:1", help="composition-weight ranges LOW:HIGH of table 1 (paper 0.1:1)")
     ap.add_argument("--top-k", default="8,128,all", help="value top-k of table 2's retrievals; all: similarity alone")
+    ap.add_argument("--distance", default="position", choices=("position", "pose"),
+                    help="position: oracle.chunk_distance (hand 0's commanded positions); pose: chunk_pose_distance "
+                         "(also the rotation and the closure, 1 rad or a full closure = 5 cm)")
     ap.add_argument("--before", type=int, default=None,
                     help="only the failed states before this step of their episode (e.g. 30: the approach and the "
                          "grasp, before a missed grasp is carried on)")
@@ -161,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     B, M, d = len(failed), len(reference), cfg.dgac
     models = dgac_inputs(cfg, models, None, run)[0]  # the V DGAC uses (dgac.value; --set dgac.value=adapted)
     policy, value = models["policy"].eval(), models["value"].eval()
+    chunk_distance = DISTANCES[args.distance]
     own = chunk_distance(td[keys.ACTION_CHUNK], expert)
     print(f"{run} iteration {k}: {B} failed states, bank {M} successful frames; the failing chunk is "
           f"{100 * own.mean():.1f} cm from the expert's ({(own < 0.03).float().mean():.0%} within 3 cm)", flush=True)
@@ -247,16 +252,17 @@ def main(argv: list[str] | None = None) -> int:
         retrieval.append(Reach(name, 100 * float(moved.mean()), None, 100 * float(under.mean()),
                                float((moved < 0.03).float().mean())))
 
-    print(f"\nDGAC's candidates (N = {args.candidates}, gate open): distance to the expert's chunk, cm")
+    print(f"\nDGAC's candidates (N = {args.candidates}, gate open): {args.distance} distance to the expert's chunk, cm")
     print("| source | mean of N | nearest of N | V(f)'s pick | nearest < 3 cm |\n|---|---|---|---|---|")
     print(f"| the failing chunk itself | {100 * own.mean():.1f} | | | {(own < 0.03).float().mean():.0%} |")
     for r in candidates:
         print(r.line())
-    print(f"\nRetrieval (reference_frame={frame}): distance to the expert's chunk, cm")
+    print(f"\nRetrieval (reference_frame={frame}): {args.distance} distance to the expert's chunk, cm")
     print("| reference | its moved chunk (V2) | the policy under it (w = 1) | moved chunk < 3 cm |\n|---|---|---|---|")
     for r in retrieval:
         print(r.line())
-    result = {"run": str(run), "iteration": k, "before": args.before, "failed_states": B, "bank": M, "profile": asdict(profile),
+    result = {"run": str(run), "iteration": k, "before": args.before, "distance": args.distance,
+              "failed_states": B, "bank": M, "profile": asdict(profile),
               "own_cm": 100 * float(own.mean()), "own_within_3cm": float((own < 0.03).float().mean()),
               "candidates": [asdict(r) for r in candidates], "retrieval_frame": frame,
               "retrieval": [asdict(r) for r in retrieval], "seconds": time.perf_counter() - t0}

@@ -116,8 +116,8 @@ def offset_chunks(chunks: torch.Tensor, metres: float, seed: int = 0) -> torch.T
 
 
 def nearest_reference_chunks(cfg, models, all_set, states, expert, frame: str = "object") -> torch.Tensor:
-    """``--oracle reference``: for failed states ``states [B]`` with the expert's chunks ``expert [B, H, 20]``, the chunk
-    of the successful frame of ``all_set`` whose chunk, moved onto the state (``DGACTransform.reference_chunk`` in
+    """``--oracle reference``: for failed states ``states [B]`` with the expert's chunks ``expert [B, H, 20]``, the
+    chunk of the successful frame of ``all_set`` whose chunk, moved onto the state (``DGACTransform.reference_chunk`` in
     ``frame``, a ``dgac.reference_frame``), is nearest the expert's in position, rotation and closure
     (``oracle.chunk_pose_distance``) -> ``[B, H, 20]``."""
     from dgacrl.dgac import DGACConfig, DGACTransform

@@ -72,6 +72,10 @@ def chunk_pose_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return chunk_distance(a, b) + METRES_PER_RADIAN * angle.mean(-1) + METRES_PER_CLOSURE * closure.mean(-1)
 
 
+#: name -> distance between chunks ``[R, H, 20]`` (m), for the analysis tools' ``--distance``
+DISTANCES = {"position": chunk_distance, "pose": chunk_pose_distance}
+
+
 def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "subgoal"):
     """The task's scripted expert (noise 0) set to the phase that ``RESUME_PHASE`` gives ``subgoal``; with
     ``resume="state"`` (needs ``obs``) a hand already above the object (``DESCEND_RADIUS``) descends."""
