@@ -216,6 +216,10 @@ def test_dagger_ceiling_relabels_the_failed_states_with_the_expert(pretrained, t
         store.close()
     failed = failed_frames(all_set, cfg.profile.repair_stride)
     assert torch.equal(saved["relabels"]["index"], failed) and len(rep) == len(failed)
+    succ_frame = torch.nonzero(all_set.ep_success[all_set.frame_episode]).flatten()[:1]
+    with pytest.raises(ValueError, match="frames of successful episodes"):  # an analysis tool's own states
+        repair_failed_states(cfg, get_method("dgac"), load_bundle(out / "bc" / "models.pt")[0], all_set, None, info,
+                             failed=torch.cat([failed[:1], succ_frame]))
     n_succ = int(all_set.ep_success[all_set.frame_episode].sum())
     assert it["windows"] == n_succ + d["repaired"]  # D_succ and the relabeled failed windows
     assert len(failed)  # the tiny policy fails: the stored chunks are the expert's, independently recomputed

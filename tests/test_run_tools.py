@@ -167,6 +167,13 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     res = json.loads(table.read_text())
     assert res["repair"]["repaired"] == res["repair"]["recoverable"] == res["repair"]["failed_states"]
     assert res["repair_method"] == "v2"
+    # DGAC redone on the failed states before step 6 alone
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--repair-method", "v2", "--episodes",
+                       "1", "--steps", "2", "--set", "dgac.delta_s=0", "--set", "dgac.delta_v=2", "--before", "6",
+                       "--json", str(table)]) == 0
+    early = json.loads(table.read_text())["repair"]
+    assert early["before"] == 6 and 0 < early["failed_states"] < res["repair"]["failed_states"]
+    assert early["repaired"] == early["failed_states"]
     # the expert oracle at every 3rd failed frame, and the distance of the run's repairs to the expert's chunks
     assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "expert",
                        "--oracle-resume", "state", "--oracle-stride", "3", "--compare-oracle", "--episodes", "1",

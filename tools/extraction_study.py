@@ -28,7 +28,8 @@ overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own st
 ``--oracle expert`` replaces the repairs by the scripted expert's chunk at the same states (the DAgger ceiling of
 DGAC's relabeling; ``--oracle-offset CM`` moves it by CM: how exact must a correction be?), ``--oracle reference``
 by the chunk of the successful frame whose moved chunk is nearest the expert's in position, rotation and closure
-(the best correction the reference bank holds); ``--oracle-before STEP`` keeps only the states before STEP.
+(the best correction the reference bank holds); ``--before STEP`` keeps only the states before STEP (for the oracle
+and for ``--repair``).
 
 ``--extra-rollouts N`` adds N more rollouts of the iteration's policy (on the next training seeds of the iteration,
 after the run's own ``rollouts_per_iter``) to its data, in memory: what would more of the loop's own data be worth?
@@ -198,8 +199,9 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-episodes", default="failed", choices=("failed", "rollouts"),
                     help="whose frames the oracle relabels: the failed episodes' (DGAC's states), or every rollout's, "
                          "successful ones too (full DAgger on the iteration's rollouts; the demos keep their chunks)")
-    ap.add_argument("--oracle-before", type=int, default=None,
-                    help="give the oracle's chunks only to failed states before this step of their episode")
+    ap.add_argument("--before", "--oracle-before", dest="before", type=int, default=None,
+                    help="relabel only the failed states before this step of their episode (the oracle's, or "
+                         "--repair's: DGAC is then redone on those states alone)")
     ap.add_argument("--compare-oracle", action="store_true",
                     help="also report how far the repaired chunks are from the expert's (resume=state) at the same "
                          "states, against the failing chunks' distance (improve/oracle.chunk_distance)")
@@ -286,8 +288,12 @@ def main(argv=None) -> int:
         print(f"redoing DGAC ({args.repair_method}): {', '.join([f'dgac.scorer={dgac.scorer}'] + args.set)}",
               flush=True)
         dgac_models, dgac_crossfit = dgac_inputs(cfg, models, crossfit, run)  # the V of dgac.value
+        states = failed_frames(all_set, cfg.profile.repair_stride)
+        if args.before is not None:
+            states = states[all_set.frame_step[states] < args.before]
         relabels, repair_stats = repair_failed_states(cfg, get_method(args.repair_method), dgac_models, all_set, None,
-                                                      info, guidance_start, dgac_crossfit)
+                                                      info, guidance_start, dgac_crossfit, failed=states)
+        repair_stats["before"] = args.before
         print(f"DGAC: {repair_stats}", flush=True)
     def expert_at(states, **kwargs):  # improve/oracle.expert_corrections in a fresh env of the run
         env = run_env(cfg, info)
@@ -312,11 +318,11 @@ def main(argv=None) -> int:
             relabels["repaired"] = relabels["repaired"] & relabels["recovered"]
         if args.oracle_offset:
             relabels["action_chunk"] = offset_chunks(relabels["action_chunk"], args.oracle_offset / 100, cfg.seed)
-        if args.oracle_before is not None:
-            relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.oracle_before)
+        if args.before is not None:
+            relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume, "episodes": args.oracle_episodes,
                         "offset_cm": args.oracle_offset,
-                        "before": args.oracle_before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
+                        "before": args.before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
     oracle_distance = None
     if args.compare_oracle and len(relabels["index"]):

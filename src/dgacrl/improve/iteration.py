@@ -80,8 +80,10 @@ def failed_frames(all_set: EpisodeWindows, stride: int) -> torch.Tensor:
 
 
 def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, store, info: dict | None = None,
-                         guidance: float = 1.0, crossfit: CrossFitValue | None = None) -> tuple[dict, dict]:
-    """DGAC over the failed windows (every ``repair_stride``-th frame), D_succ windows as references.
+                         guidance: float = 1.0, crossfit: CrossFitValue | None = None,
+                         failed: torch.Tensor | None = None) -> tuple[dict, dict]:
+    """DGAC over the failed windows (every ``repair_stride``-th frame, or the global window indices ``failed [R]``
+    of failed episodes' frames that an analysis tool chooses), D_succ windows as references.
 
     ``store``: the run's experience store, whose D_repair becomes these repairs (None: not stored, for analysis
     tools). Candidates are scored by ``cfg.dgac.scorer`` (``learned``: V(f(o, a)), the method; ``simulator`` /
@@ -95,7 +97,10 @@ def repair_failed_states(cfg, method: Method, models, all_set: EpisodeWindows, s
     from dgacrl.dgac import DGACConfig, DGACTransform
 
     succ_frames = all_set.ep_success[all_set.frame_episode]
-    failed = failed_frames(all_set, cfg.profile.repair_stride)
+    if failed is None:
+        failed = failed_frames(all_set, cfg.profile.repair_stride)
+    elif succ_frames[failed].any():
+        raise ValueError("repair_failed_states: `failed` holds frames of successful episodes; DGAC repairs failed ones.")
     reference = torch.nonzero(succ_frames).squeeze(-1)
     empty = {"index": failed[:0], "action_chunk": torch.zeros(0), "repaired": torch.zeros(0, dtype=torch.bool),
              "value_gain": torch.zeros(0)}
