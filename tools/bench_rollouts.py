@@ -97,6 +97,8 @@ def main() -> None:
                     help="also profile this many episodes of the loop and of TorchRL's env.rollout in this process "
                          "(call_profile: Python calls per step, time in TorchRL/TensorDict's own code)")
     args = ap.parse_args()
+    if args.episodes < 1 or args.workers < 1 or args.rounds < 1 or args.profile < 0:
+        ap.error("--episodes, --workers and --rounds must be >= 1 and --profile >= 0")
 
     import torch
 
