@@ -77,8 +77,8 @@ def call_profile(play, seeds: list[int]) -> dict:
     stats = pstats.Stats(prof).stats  # (file, line, name) -> (primitive calls, calls, tottime, cumtime, callers)
     own = sum(v[2] for (f, _, _), v in stats.items() if "/torchrl/" in f or "/tensordict/" in f)
     linear = sum(v[2] for (_, _, name), v in stats.items() if name == "<built-in method torch._C._nn.linear>")
-    return {"steps": steps, "calls": sum(v[1] for v in stats.values()),
-            "calls_per_step": round(sum(v[1] for v in stats.values()) / max(steps, 1)),
+    calls = sum(v[1] for v in stats.values())
+    return {"steps": steps, "calls": calls, "calls_per_step": round(calls / max(steps, 1)),
             "profiled_s": round(sum(v[2] for v in stats.values()), 2), "torchrl_tensordict_s": round(own, 2),
             "linear_s": round(linear, 2)}
 

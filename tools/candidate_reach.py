@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     from dgacrl.eval.probe import load_iteration
     from dgacrl.improve.iteration import dgac_inputs, failed_frames
     from dgacrl.improve.loop import read_run
-    from dgacrl.improve.oracle import DISTANCES, expert_corrections
+    from dgacrl.improve.oracle import DISTANCES, expert_corrections, nearest_reference
     from dgacrl.improve.run_setup import run_env
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -208,11 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         name = "similarity alone (top-k = all)" if kk == "all" else f"value top-{top}, then the most similar (paper)"
         choices[name] = R.retrieve(v_q, v_b, q_feat, b_feat, similarity, top, td.get(keys.INSTRUCTION_ID, None),
                                    refs.get(keys.INSTRUCTION_ID, None)).index
-    oracle = torch.empty(B, dtype=torch.long)  # the bank frame whose moved chunk is nearest the expert's
-    for i in range(B):
-        moved = ref_tr.reference_chunk(td[i : i + 1].expand(M), torch.arange(M))
-        oracle[i] = chunk_distance(moved, expert[i : i + 1].expand(M, -1, -1)).argmin()
-    choices["oracle: the frame nearest the expert's chunk"] = oracle
+    # the bank frame whose moved chunk is nearest the expert's
+    choices["oracle: the frame nearest the expert's chunk"] = nearest_reference(ref_tr, td, expert, chunk_distance)
     profile = state_profile(all_set, reference, td, expert, choices)
     print("What the failed states are and where their best references lie:\n" + profile.text(), flush=True)
     # one reference per candidate: the N most similar successful frames (similarity alone), each giving its moved

@@ -107,13 +107,15 @@ def rollout_frames(all_set, stride: int) -> torch.Tensor:
 
 def offset_chunks(chunks: torch.Tensor, metres: float, seed: int = 0) -> torch.Tensor:
     """``--oracle-offset``: chunks ``[B, H, 20]`` with every hand's commanded positions moved by ``metres`` in a random
-    direction per chunk (``geometry`` layout: hand ``k`` at ``[10k : 10k + 3]``); rotations and closures kept."""
+    direction per chunk (``frame.translate_window``, both hand slots); rotations and closures kept."""
+    from tensordict import TensorDict
+
+    from dgacrl.dgac.frame import translate_window
+
     d = torch.randn(chunks.shape[0], 3, generator=torch.Generator().manual_seed(seed))
     d = metres * d / d.norm(dim=-1, keepdim=True)
-    out = chunks.clone()
-    out[..., 0:3] += d[:, None].to(out.dtype)
-    out[..., 10:13] += d[:, None].to(out.dtype)
-    return out
+    moved = translate_window(TensorDict({keys.ACTION_CHUNK: chunks}, batch_size=[chunks.shape[0]]), d)
+    return moved[keys.ACTION_CHUNK]
 
 
 def nearest_reference_chunks(cfg, models, all_set, states, expert, frame: str = "object") -> torch.Tensor:
@@ -122,18 +124,15 @@ def nearest_reference_chunks(cfg, models, all_set, states, expert, frame: str = 
     ``frame``, a ``dgac.reference_frame``), is nearest the expert's in position, rotation and closure
     (``oracle.chunk_pose_distance``) -> ``[B, H, 20]``."""
     from dgacrl.dgac import DGACConfig, DGACTransform
-    from dgacrl.improve.oracle import chunk_distance, chunk_pose_distance
+    from dgacrl.geometry import HAND_DIM, pose_distance
+    from dgacrl.improve.oracle import chunk_distance, chunk_pose_distance, nearest_reference
 
     bank = torch.nonzero(all_set.ep_success[all_set.frame_episode]).squeeze(-1)
     tr = DGACTransform(models["policy"], models["dynamics"], models["value"], DGACConfig.from_schema(
         cfg.dgac, seed=cfg.seed, reference_frame=frame, candidate_source="references",
     )).set_reference(all_set.__getitems__(bank))
     td, m = all_set.__getitems__(states), len(bank)
-    out = torch.empty_like(expert)
-    for i in range(len(states)):
-        moved = tr.reference_chunk(td[i : i + 1].expand(m), torch.arange(m))
-        out[i] = moved[chunk_pose_distance(moved, expert[i : i + 1].expand(m, -1, -1)).argmin()]
-    from dgacrl.geometry import HAND_DIM, pose_distance
+    out = tr.reference_chunk(td, nearest_reference(tr, td, expert, chunk_pose_distance))
 
     angle = pose_distance(out[..., :HAND_DIM], expert[..., :HAND_DIM])[1].mean()
     print(f"reference oracle: the nearest moved chunk is {100 * float(chunk_distance(out, expert).mean()):.1f} cm and "
@@ -183,8 +182,9 @@ def main(argv=None) -> int:
                     help="replace the repairs by the scripted expert's chunk at the same failed states (the DAgger "
                          "ceiling of DGAC's relabeling, improve/oracle.py); expert-recovered keeps only the states "
                          "from which the expert still succeeds within the episode's budget; reference: the chunk of "
-                         "the successful frame whose chunk, moved onto the failed state (dgac.reference_frame), is "
-                         "nearest the expert's (resume=state): the best correction the reference bank holds"),
+                         "the successful frame whose chunk, moved onto the failed state (--oracle-frame), is "
+                         "nearest the expert's (resume=state) in position, rotation and closure: the best "
+                         "correction the reference bank holds"),
     ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
                     help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
                          "in at such a state (improve/oracle.resume_expert)")

@@ -76,6 +76,18 @@ def chunk_pose_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 DISTANCES = {"position": chunk_distance, "pose": chunk_pose_distance}
 
 
+def nearest_reference(transform, td, target: torch.Tensor, distance=chunk_distance) -> torch.Tensor:
+    """``[B]`` bank rows: for each failed state of ``td [B]``, the frame of ``transform``'s reference bank
+    (``DGACTransform`` with ``candidate_source="references"``) whose chunk, moved onto the state
+    (``transform.reference_chunk``), is nearest ``target [B, H, 20]`` (e.g. the expert's chunks) by ``distance``."""
+    m = transform.bank_size
+    out = torch.empty(td.batch_size[0], dtype=torch.long)
+    for i in range(len(out)):
+        moved = transform.reference_chunk(td[i : i + 1].expand(m), torch.arange(m))
+        out[i] = distance(moved, target[i : i + 1].expand(m, -1, -1)).argmin()
+    return out
+
+
 def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "subgoal"):
     """The task's scripted expert (noise 0) set to the phase that ``RESUME_PHASE`` gives ``subgoal``; with
     ``resume="state"`` (needs ``obs``) a hand already above the object (``DESCEND_RADIUS``) descends."""
