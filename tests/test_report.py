@@ -14,5 +14,24 @@ def test_verdict_reads_the_intervals():
     assert "worse than its BC start" in verdict(_results(40, 20))
     same = verdict(_results(25, 28))
     assert "no significant change" in same and "25/50" in same and "28/50" in same
-    assert "quick profile" in verdict(_results(25, 28, profile="quick")) and "quick" not in same
+    quick = verdict(_results(25, 28, profile="quick"))
+    assert "quick profile is too small to expect an improvement" in quick and "quick" not in same
     assert verdict({"stages": {}, "final": {"successes": 1}, "eval_episodes": 2}) == ""
+
+
+def test_final_evaluation_reuses_the_last_stage_only_when_it_is_the_same_evaluation():
+    from types import SimpleNamespace
+
+    from dgacrl.improve.loop import last_stage_eval
+    from dgacrl.improve.methods import get_method
+
+    ev = {"success_rate": 0.5, "successes": 25, "episodes": 50, "ci95": [0.36, 0.64], "invalid": 0}
+    done = {"bc": {**ev, "bundle": "/r/bc/models.pt"}, "iter2": {**ev, "bundle": "/r/iter2/models.pt", "guidance": 1.5}}
+    stages = SimpleNamespace(done=done.get)
+    p = SimpleNamespace(iterations=2, eval_episodes=50)
+    assert last_stage_eval(stages, get_method("dgac"), p, "/r/iter2/models.pt") == ev
+    assert last_stage_eval(stages, get_method("bc"), p, "/r/bc/models.pt") == ev
+    assert last_stage_eval(stages, get_method("dgac"), p, "/r/bc/models.pt") is None  # another policy
+    assert last_stage_eval(stages, get_method("dgac"), SimpleNamespace(iterations=2, eval_episodes=20),
+                           "/r/iter2/models.pt") is None  # another number of episodes
+    assert last_stage_eval(SimpleNamespace(done=lambda name: None), get_method("bc"), p, "/r/bc/models.pt") is None

@@ -350,8 +350,8 @@ class ProfileSchema:
     iterations: int = 2
     rollouts_per_iter: int = 20
     finetune_steps: int = 100
-    stage_eval_episodes: int = 10
-    eval_episodes: int = 20
+    stage_eval_episodes: int = 50
+    eval_episodes: int = 50
     repair_stride: int = 5
     batch_size: int = 32
     #: held-out states of the counterfactual probe (eval/probe.py) after each iteration's DGAC; 0: none

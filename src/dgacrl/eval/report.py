@@ -30,8 +30,10 @@ def verdict(results: dict) -> str:
         text = (f"BC {bc['successes']}/{bc['episodes']} and final {final['successes']}/{results['eval_episodes']} "
                 "are within each other's 95% intervals: this run shows no significant change")
     if results.get("profile") == "quick":
-        text += (" (quick profile: a small fraction of the paper's training budgets, sized to run in minutes, "
-                 "src/dgacrl/conf/profile/quick.yaml; measure the method with profile=default over 3 seeds, docs/results.md)")
+        text += (". The quick profile is too small to expect an improvement: its budgets are a small fraction of the "
+                 "paper's, sized to run in minutes (src/dgacrl/conf/profile/quick.yaml), and even the larger profiles "
+                 "measured in docs/results.md show no gain of DGAC over its BC start on this simulated Box task; "
+                 "measure the method with profile=default over 3 seeds")
     return text + "."
 
 

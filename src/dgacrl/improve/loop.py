@@ -468,6 +468,21 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
             "ci95": [lo, hi], "invalid": stats.invalid}
 
 
+#: the fields of ``evaluate_policy``'s result
+EVAL_FIELDS = ("success_rate", "successes", "episodes", "ci95", "invalid")
+
+
+def last_stage_eval(stages, method, profile, current: Path) -> dict | None:
+    """The evaluation of the run's last stage (the last iteration, or BC without a loop) when it already is the
+    final one: the same policy bundle ``current`` on ``profile.eval_episodes`` seeds from the same first
+    evaluation seed, with the guidance the final evaluation uses. ``None`` otherwise (e.g. fewer stage episodes)."""
+    name = f"iter{profile.iterations}" if method.loop and profile.iterations > 0 else "bc"
+    last = stages.done(name)
+    if not last or last.get("episodes") != profile.eval_episodes or Path(last.get("bundle", "")) != Path(current):
+        return None
+    return {k: last[k] for k in EVAL_FIELDS if k in last}
+
+
 def policy_videos(cfg: ImproveConfig, out: Path, policies: list[tuple[str, Path, float]]) -> list[dict]:
     """GIFs of each policy ``(label, bundle, guidance)`` on the first ``cfg.gifs`` evaluation seeds, the same seeds
     for every policy, each the episode its evaluation ran on that seed (``PolicyActor.reset(seed)`` draws the
@@ -641,8 +656,13 @@ def run_improve(cfg: ImproveConfig) -> dict:
 
     # --- final evaluation ------------------------------------------------------------------------------
     if not stages.done("final"):
-        models, info = load_bundle(current)
-        ev = evaluate_policy(cfg, models, info, p.eval_episodes, cfg.eval_seed, guidance, "final eval")
+        ev = last_stage_eval(stages, method, p, current)
+        if ev is not None:
+            log(f"final evaluation: the last stage's ({ev['successes']}/{ev['episodes']}, the same policy on the "
+                "same evaluation seeds)")
+        else:
+            models, info = load_bundle(current)
+            ev = evaluate_policy(cfg, models, info, p.eval_episodes, cfg.eval_seed, guidance, "final eval")
         stages.finish("final", {**ev, "bundle": str(current), "guidance": guidance, "first_eval_seed": cfg.eval_seed})
     final = stages.done("final")
     save_bundle(out / "final_policy.pt", *_reload(current), extra={"stage": "final", "guidance": guidance,
