@@ -200,6 +200,15 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     assert res["repair"]["oracle"] == "reference" and res["oracle_distance"]["repair_to_expert_cm"] >= 0
     with pytest.raises(SystemExit, match="--oracle-resume state"):
         study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "reference", "--episodes", "1"])
+    # a correction planned without the expert: the adaptation controller's pre-contact motion to the afforded contact
+    assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "planner",
+                       "--oracle-stride", "3", "--compare-oracle", "--episodes", "1", "--steps", "2",
+                       "--json", str(table)]) == 0
+    res = json.loads(table.read_text())
+    rep = res["repair"]
+    assert rep["oracle"] == "planner" and rep["controller"] == "planner"
+    assert rep["corrected"] + rep["unplanned"] <= rep["states"] and rep["corrected"] >= 1
+    assert res["oracle_distance"]["repair_to_expert_cm"] > 0.1  # another motion than the expert's
     # full DAgger: the expert at every 3rd frame of every rollout, successful ones too, never at a demo's frame
     import torch
 
@@ -264,6 +273,20 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
                        "--top-k", "all", "--distance", "pose", "--json", str(table)]) == 0
     pose = json.loads(table.read_text())
     assert pose["distance"] == "pose" and pose["own_cm"] >= res["own_cm"] - 1e-4
+    # human videos in the reference bank: more frames, the same failed states; the oracle can only come nearer
+    human = pretrained.parent / "human"
+    assert reach.main([str(out), "--iteration", "1", "--candidates", "2", "--frames", "object", "--w", "1:1",
+                       "--top-k", "all", "--distance", "pose", "--bank-human", str(human), "--json", str(table)]) == 0
+    more = json.loads(table.read_text())
+    assert more["bank_human_episodes"] >= 1 and more["bank"] > pose["bank"]
+    assert more["failed_states"] == pose["failed_states"] and more["own_cm"] == pytest.approx(pose["own_cm"])
+    oracle = {r["source"].split(":")[0]: r["mean_cm"] for r in more["retrieval"]}["oracle"]
+    assert oracle <= {r["source"].split(":")[0]: r["mean_cm"] for r in pose["retrieval"]}["oracle"] + 1e-4
+    with pytest.raises(SystemExit, match="--bank-human .*no such directory"):
+        reach.main([str(out), "--iteration", "1", "--bank-human", str(tmp_path / "missing")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="--bank-human .*No episodes"):
+        reach.main([str(out), "--iteration", "1", "--bank-human", str(tmp_path / "empty")])
     # more of the loop's own data: 2 extra rollouts in memory; the store is not touched
     store_files = sorted(p.name for p in (out / "store").rglob("*"))
     assert study.main([str(out), "--iteration", "1", "--variants", "filtered,contrast", "--extra-rollouts",

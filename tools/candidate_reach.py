@@ -20,8 +20,13 @@ of hand 0's commanded positions (cm); ``--distance pose`` adds the rotation and 
 If the nearest of N is as far as the failing chunk, no scorer can make DGAC's repairs corrective; if the oracle
 reference is near and the retrieved one far, retrieval is what limits the candidates.
 
+``--bank-human DIR`` adds the successful episodes of the run's task in the human-video corpus ``DIR`` (the hand's,
+in the same embodiment-agnostic actions) to the reference bank: would a bank of human videos hold nearer
+corrections, and would retrieval find them?
+
     python tools/candidate_reach.py RUN --iteration 1 [--candidates 16] [--frames failed,object] \
-        [--w 0.1:1,1:1] [--top-k 8,128,all] [--before STEP] [--distance position|pose] [--json OUT.json]
+        [--w 0.1:1,1:1] [--top-k 8,128,all] [--before STEP] [--distance position|pose] [--bank-human DIR] \
+        [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -98,6 +103,21 @@ def _w_range(text: str) -> tuple[float, float]:
     return float(lo), float(hi or lo)
 
 
+def human_references(corpus: str, task: str) -> list:
+    """``[(TensorDict, meta)]``: the successful episodes of ``task`` in the human-video corpus ``corpus``
+    (``SystemExit`` when it has none)."""
+    from dgacrl.data.episode import list_episodes, load_episode
+
+    try:
+        paths = list_episodes(corpus)
+    except FileNotFoundError as e:
+        raise SystemExit(f"--bank-human {corpus}: {e}") from None
+    episodes = [(td, meta) for td, meta in map(load_episode, paths) if meta["success"] and meta.get("task") == task]
+    if not episodes:
+        raise SystemExit(f"--bank-human {corpus}: no successful {task!r} episode in the corpus.")
+    return episodes
+
+
 def policy_under(policy, windows, steps: int, seed: int = 0) -> torch.Tensor:
     """The policy's chunk ``[B, H, 20]`` under the contexts of ``windows [B]`` alone (DGAC's ``w = 1`` candidate)."""
     from dgacrl.dgac import candidates as C
@@ -134,11 +154,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--before", type=int, default=None,
                     help="only the failed states before this step of their episode (e.g. 30: the approach and the "
                          "grasp, before a missed grasp is carried on)")
+    ap.add_argument("--bank-human", default=None, metavar="DIR",
+                    help="add the successful episodes of the run's task in this human-video corpus to the bank")
     ap.add_argument("--set", action="append", default=[], help="dgac.* overrides, key=value (e.g. dgac.value=adapted)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.bank_human and not Path(args.bank_human).is_dir():
+        raise SystemExit(f"--bank-human {args.bank_human}: no such directory (a human-video corpus, e.g. "
+                         "CACHE/pretrain_*/human).")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     run, k = Path(args.run), args.iteration
@@ -148,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--set {args.set}: only dgac.* settings (DGACSchema fields) can be set.")
     cfg = replace(cfg, dgac=replace(cfg.dgac, **{key[5:]: v for key, v in overrides.items()}))
     cfg.validate()
-    all_set = EpisodeWindows(succ + fail, replace(info["window"], indicator=1), info["vocab"])
+    human = human_references(args.bank_human, cfg.task) if args.bank_human else []
+    all_set = EpisodeWindows(succ + human + fail, replace(info["window"], indicator=1), info["vocab"])
     failed = failed_frames(all_set, cfg.profile.repair_stride)
     if args.before is not None:
         failed = failed[all_set.frame_step[failed] < args.before]
@@ -167,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     policy, value = models["policy"].eval(), models["value"].eval()
     chunk_distance = DISTANCES[args.distance]
     own = chunk_distance(td[keys.ACTION_CHUNK], expert)
-    print(f"{run} iteration {k}: {B} failed states, bank {M} successful frames; the failing chunk is "
+    print(f"{run} iteration {k}: {B} failed states, bank {M} successful frames ({len(human)} human episodes); "
+          f"the failing chunk is "
           f"{100 * own.mean():.1f} cm from the expert's ({(own < 0.03).float().mean():.0%} within 3 cm)", flush=True)
 
     candidates: list[Reach] = []
@@ -259,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in retrieval:
         print(r.line())
     result = {"run": str(run), "iteration": k, "before": args.before, "distance": args.distance,
-              "failed_states": B, "bank": M, "profile": asdict(profile),
+              "failed_states": B, "bank": M, "bank_human_episodes": len(human), "profile": asdict(profile),
               "own_cm": 100 * float(own.mean()), "own_within_3cm": float((own < 0.03).float().mean()),
               "candidates": [asdict(r) for r in candidates], "retrieval_frame": frame,
               "retrieval": [asdict(r) for r in retrieval], "seconds": time.perf_counter() - t0}

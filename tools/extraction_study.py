@@ -28,8 +28,9 @@ overrides (e.g. ``dgac.delta_s=0``), on the same failed states; the run's own st
 ``--oracle expert`` replaces the repairs by the scripted expert's chunk at the same states (the DAgger ceiling of
 DGAC's relabeling; ``--oracle-offset CM`` moves it by CM: how exact must a correction be?), ``--oracle reference``
 by the chunk of the successful frame whose moved chunk is nearest the expert's in position, rotation and closure
-(the best correction the reference bank holds); ``--before STEP`` keeps only the states before STEP (for the oracle
-and for ``--repair``).
+(the best correction the reference bank holds), ``--oracle planner`` by a correction planned without the expert
+(the adaptation controller's pre-contact motion to the afforded contact, then a grasp: ``oracle.PlannedCorrection``);
+``--before STEP`` keeps only the states before STEP (for the oracle and for ``--repair``).
 
 ``--extra-rollouts N`` adds N more rollouts of the iteration's policy (on the next training seeds of the iteration,
 after the run's own ``rollouts_per_iter``) to its data, in memory: what would more of the loop's own data be worth?
@@ -178,13 +179,14 @@ def main(argv=None) -> int:
     ap.add_argument("--repair-method", default="dgac",
                     help="the method whose selection redoes DGAC (dgac, or an ablation v2-v5: v2 copies the retrieved "
                          "reference's chunk)")
-    ap.add_argument("--oracle", default=None, choices=("expert", "expert-recovered", "reference"),
+    ap.add_argument("--oracle", default=None, choices=("expert", "expert-recovered", "reference", "planner"),
                     help="replace the repairs by the scripted expert's chunk at the same failed states (the DAgger "
                          "ceiling of DGAC's relabeling, improve/oracle.py); expert-recovered keeps only the states "
                          "from which the expert still succeeds within the episode's budget; reference: the chunk of "
                          "the successful frame whose chunk, moved onto the failed state (--oracle-frame), is "
                          "nearest the expert's (resume=state) in position, rotation and closure: the best "
-                         "correction the reference bank holds"),
+                         "correction the reference bank holds; planner: no expert, the adaptation controller's "
+                         "pre-contact motion to the afforded contact of the instruction (oracle.PlannedCorrection)"),
     ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
                     help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
                          "in at such a state (improve/oracle.resume_expert)")
@@ -308,8 +310,9 @@ def main(argv=None) -> int:
             states = rollout_frames(all_set, args.oracle_stride or cfg.profile.repair_stride)
         else:
             states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
-        relabels, oracle_stats = expert_at(states, resume=args.oracle_resume)
-        if args.oracle_resume == "state":
+        controller = "planner" if args.oracle == "planner" else "expert"
+        relabels, oracle_stats = expert_at(states, resume=args.oracle_resume, controller=controller)
+        if args.oracle_resume == "state" and controller == "expert":
             expert_chunks = relabels["action_chunk"]
         if args.oracle == "reference":
             relabels["action_chunk"] = nearest_reference_chunks(cfg, models, all_set, states,

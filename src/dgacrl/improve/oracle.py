@@ -8,6 +8,11 @@ on the demos plus these chunks measures what a perfect selection at DGAC's state
 letting the expert go on to the episode's end says which failed states one could still turn into a success
 within the budget (``recovered``), the recoverability ground truth of the similarity gate.
 
+``controller="planner"`` replaces the expert by a correction a robot could plan without one
+(``PlannedCorrection``): the autonomous adaptation's pre-contact motion (``improve/precontact.py``) to the
+contact the affordance proposer gives the episode's instruction, then closing on a grasp. It asks whether a
+valid correction in another style than the demos' is worth supervision.
+
 Where to resume (``resume``): ``"subgoal"`` starts the subgoal's first phase (a missed grasp re-approaches from
 the hover point); ``"state"`` starts the phase the demonstrations are in at such a state (a hand already in
 the cone above the object descends), so the corrections agree with the demos where the states look alike —
@@ -33,6 +38,8 @@ RESUME_PHASE = {"box": ("approach", "transport", "lower")}
 #: (the failing Box policy misses its grasps 2-5 cm off the object: ``tools/extraction_study.py --oracle``)
 DESCEND_RADIUS = 0.05
 RESUMES = ("subgoal", "state")
+#: who gives the corrections: the task's scripted expert, or the adaptation controller's planned motion
+CONTROLLERS = ("expert", "planner")
 
 
 @dataclass
@@ -44,6 +51,8 @@ class OracleStats:
     recovered: int  # states from which the expert, going on, succeeds within the episode's budget
     recovered_by_subgoal: dict[int, list[int]]  # subgoal -> [recovered, corrected]
     seconds: float
+    controller: str = "expert"
+    unplanned: int = 0  # planner: states whose scene affords no contact for the instruction (left unrelabeled)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -114,8 +123,44 @@ def resume_expert(env, subgoal: int, obs: dict | None = None, resume: str = "sub
     return expert
 
 
+class PlannedCorrection:
+    """``act(obs) -> [20]``: the pre-contact motion of autonomous adaptation (``AdaptationController`` without a
+    policy, its action variation off) from ``obs`` to ``contact``; once there, a grasp contact (closure 0) closes the
+    hand and holds, any other contact holds. Planned from the observation alone (the affordance proposer reads the
+    object tokens), so a robot could make it; its motion (rise to a safe height, over, down) is not the demos'."""
+
+    def __init__(self, contact):
+        from dgacrl.improve.precontact import AdaptationController, PreContactConfig
+
+        self.contact = contact
+        self.controller = AdaptationController(contact, None, PreContactConfig(retarget_prob=0.0, near_miss_prob=0.0))
+        self._last: np.ndarray | None = None
+
+    @classmethod
+    def plan(cls, env, obs: dict, instruction: str) -> "PlannedCorrection | None":
+        """The correction towards the first contact ``AffordanceProposer`` affords ``instruction`` in the scene of
+        ``obs`` (``env`` shows the scene); None when none is feasible there (e.g. the object already in the hand)."""
+        from dgacrl.improve.proposer import AffordanceProposer
+
+        contacts = [c.contact for c in AffordanceProposer().candidates(env, obs) if c.instruction == instruction]
+        return cls(contacts[0]) if contacts else None
+
+    def act(self, obs: dict) -> np.ndarray:
+        ctl = self.controller
+        if ctl.expert is None or not ctl.pre_contact_done:
+            action = ctl.act(obs)
+            if not ctl.pre_contact_done:
+                self._last = action
+                return action
+        action = (self._last if self._last is not None else np.asarray(obs[keys.WRIST], np.float32)).copy()
+        if self.contact.closure == 0.0:
+            action[9] = action[19] = 1.0  # a grasp: close at the contact
+        self._last = action
+        return action
+
+
 def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end: bool = True,
-                       resume: str = "subgoal") -> tuple[dict, OracleStats]:
+                       resume: str = "subgoal", controller: str = "expert") -> tuple[dict, OracleStats]:
     """The expert's chunk at each failed window of ``all_set`` (global window ``index [R]``).
 
     ``env``: the run's gymnasium env (a ``ManipulationEnv``, deterministic replay). Returns ``relabels`` in
@@ -123,8 +168,12 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
     commands; padded with its last one where the episode ended inside the chunk), ``repaired [R]`` (False
     only for terminal frames), ``value_gain [R]`` (zeros: nothing is scored) — plus ``recovered [R]`` and the
     stats. ``to_end``: let the expert go on after the chunk to see whether the state is recoverable; ``resume``:
-    where the expert starts (``resume_expert``)."""
+    where the expert starts (``resume_expert``); ``controller="planner"``: ``PlannedCorrection`` of the episode's
+    instruction instead of the expert (states where it plans nothing stay unrelabeled, counted as ``unplanned``)."""
     from dgacrl.improve.sim_scorer import Replay
+
+    if controller not in CONTROLLERS:
+        raise ValueError(f"Unknown correction controller {controller!r}; choose one of {list(CONTROLLERS)}.")
 
     t0 = time.perf_counter()
     horizon = all_set.cfg.chunk
@@ -136,13 +185,20 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
     recovered = torch.zeros(len(index), dtype=torch.bool)
     subgoals = torch.zeros(len(index), dtype=torch.long)
     replay = Replay(env, all_set)
+    unplanned = 0
     for r in order:
         snap = replay.at(int(ep_of[r]), int(step_of[r]))
         if snap.done:
             continue
         status = base.task.evaluate(base.model, base.data, base.embodiment)
         subgoals[r] = status.subgoal
-        expert = resume_expert(env, status.subgoal, snap.obs, resume)
+        if controller == "planner":
+            expert = PlannedCorrection.plan(env, snap.obs, all_set.metas[int(ep_of[r])]["instruction"])
+            if expert is None:
+                unplanned += 1
+                continue
+        else:
+            expert = resume_expert(env, status.subgoal, snap.obs, resume)
         obs, ended, actions = snap.obs, False, []
         while not ended and (to_end or len(actions) < horizon):
             action = expert.act(obs)
@@ -156,7 +212,8 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
     by_subgoal = {int(g): [int((recovered & repaired & (subgoals == g)).sum()), int((repaired & (subgoals == g)).sum())]
                   for g in torch.unique(subgoals[repaired]).tolist()}
     stats = OracleStats(states=len(index), corrected=int(repaired.sum()), recovered=int(recovered.sum()),
-                        recovered_by_subgoal=by_subgoal, seconds=time.perf_counter() - t0)
+                        recovered_by_subgoal=by_subgoal, seconds=time.perf_counter() - t0, controller=controller,
+                        unplanned=unplanned)
     relabels = {"index": index, "action_chunk": chunks, "repaired": repaired, "value_gain": torch.zeros(len(index)),
                 "recovered": recovered}
     return relabels, stats
