@@ -1,5 +1,7 @@
 """The run's plain-language verdict (eval/report.py): significance by Wilson-interval overlap."""
 
+import pytest
+
 from dgacrl.eval.report import verdict
 
 
@@ -17,6 +19,18 @@ def test_verdict_reads_the_intervals():
     quick = verdict(_results(25, 28, profile="quick"))
     assert "quick profile is too small to expect an improvement" in quick and "quick" not in same
     assert verdict({"stages": {}, "final": {"successes": 1}, "eval_episodes": 2}) == ""
+    # halved on 50 episodes each: the Wilson intervals overlap (35-61% and 14-37%), the difference's interval does not
+    halved = verdict(_results(24, 12))
+    assert "worse than its BC start" in halved and "-24 points" in halved
+
+
+def test_difference_interval_is_newcombes_method_10():
+    from dgacrl.eval.stats import difference_interval
+
+    d, lo, hi = difference_interval(48, 80, 56, 70)  # Newcombe (1998), Table II, example (a): 56/70 - 48/80
+    assert d == pytest.approx(0.2) and lo == pytest.approx(0.0524, abs=1e-4) and hi == pytest.approx(0.3339, abs=1e-4)
+    d, lo, hi = difference_interval(10, 10, 0, 10)
+    assert d == -1 and -1 <= lo < hi < 0
 
 
 def test_final_evaluation_reuses_the_last_stage_only_when_it_is_the_same_evaluation():

@@ -350,7 +350,9 @@ class ProfileSchema:
     iterations: int = 2
     rollouts_per_iter: int = 20
     finetune_steps: int = 100
-    stage_eval_episodes: int = 50
+    #: evaluation episodes of the intermediate iterations' policies; the BC stage and the final policy (the last
+    #: iteration's) get ``eval_episodes``, on the same evaluation seeds, so the run compares them at equal size
+    stage_eval_episodes: int = 10
     eval_episodes: int = 50
     repair_stride: int = 5
     batch_size: int = 32

@@ -12,23 +12,24 @@ SPLIT_NAMES = {0: "successful", 1: "failed", 2: "repaired"}
 
 
 def verdict(results: dict) -> str:
-    """One plain sentence on what the run's numbers can show: whether the final policy differs from the
-    BC stage beyond the overlap of their 95% Wilson intervals, and, for the quick profile, that its
-    budgets are far below what the method needs (docs/results.md has the measured profiles)."""
-    from dgacrl.eval.stats import wilson_interval
+    """One plain sentence on what the run's numbers can show: the change from the BC stage to the final policy
+    with its 95% interval (``stats.difference_interval``), whether that excludes no change, and, for the quick
+    profile, that its budgets are far below what the method needs (docs/results.md has the measured profiles)."""
+    from dgacrl.eval.stats import difference_interval
 
     bc, final = results["stages"].get("bc"), results["final"]
     if bc is None:
         return ""
-    b_lo, b_hi = wilson_interval(bc["successes"], bc["episodes"])
-    f_lo, f_hi = wilson_interval(final["successes"], results["eval_episodes"])
-    if f_lo > b_hi:
-        text = "the final policy is better than its BC start beyond the 95% intervals"
-    elif f_hi < b_lo:
-        text = "the final policy is worse than its BC start beyond the 95% intervals"
+    n = results["eval_episodes"]
+    d, lo, hi = difference_interval(bc["successes"], bc["episodes"], final["successes"], n)
+    change = (f"BC {bc['successes']}/{bc['episodes']} -> final {final['successes']}/{n}: "
+              f"{100 * d:+.0f} points [95% CI {100 * lo:+.0f}, {100 * hi:+.0f}]")
+    if lo > 0:
+        text = f"{change}; the final policy is better than its BC start"
+    elif hi < 0:
+        text = f"{change}; the final policy is worse than its BC start"
     else:
-        text = (f"BC {bc['successes']}/{bc['episodes']} and final {final['successes']}/{results['eval_episodes']} "
-                "are within each other's 95% intervals: this run shows no significant change")
+        text = f"{change}; this run shows no significant change"
     if results.get("profile") == "quick":
         text += (". The quick profile is too small to expect an improvement: its budgets are a small fraction of the "
                  "paper's, sized to run in minutes (src/dgacrl/conf/profile/quick.yaml), and even the larger profiles "

@@ -20,6 +20,18 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, float(ci.low)), min(1.0, float(ci.high))
 
 
+def difference_interval(s1: int, n1: int, s2: int, n2: int, z: float = 1.959964) -> tuple[float, float, float]:
+    """``(diff, lo, hi)``: the difference of two success rates ``s2/n2 - s1/n1`` and its interval by Newcombe's
+    hybrid score method (his method 10: the two Wilson intervals combined), at the confidence level of ``z``. An
+    interval that excludes 0 says the two rates differ at that level (two independent samples; on the same
+    evaluation seeds it is conservative)."""
+    p1, p2 = s1 / n1, s2 / n2
+    l1, u1 = wilson_interval(s1, n1, z)
+    l2, u2 = wilson_interval(s2, n2, z)
+    d = p2 - p1
+    return d, d - float(np.hypot(p2 - l2, u1 - p1)), d + float(np.hypot(u2 - p2, p1 - l1))
+
+
 @dataclass
 class RolloutStats:
     """Outcome of ``episodes`` rollouts: successes, invalid (unstable) episodes, mean length."""

@@ -624,7 +624,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
         policy = timed("bc", lambda: train_policy(cfg, pretrained, demo_set, out / "bc", "bc", bc_steps))
         _with_policy(adapted, policy, bc_bundle, {"stage": "bc"})
         models, info = load_bundle(bc_bundle)
-        ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, 1.0, "eval bc")
+        ev = evaluate_policy(cfg, models, info, p.eval_episodes, cfg.eval_seed, 1.0, "eval bc")  # the baseline
         stages.finish("bc", {**ev, "bundle": str(bc_bundle)})
         write_run_log(out, stages.state["done"], cfg.wandb)
         log(f"BC policy: success {ev['successes']}/{ev['episodes']}")
@@ -646,7 +646,8 @@ def run_improve(cfg: ImproveConfig) -> dict:
                                    guidance=guidance)
             models, info = load_bundle(result["bundle"])
             guidance = result["guidance"]
-            ev = evaluate_policy(cfg, models, info, p.stage_eval_episodes, cfg.eval_seed, guidance, f"eval {name}")
+            episodes = p.eval_episodes if k == p.iterations else p.stage_eval_episodes  # the last: the final policy
+            ev = evaluate_policy(cfg, models, info, episodes, cfg.eval_seed, guidance, f"eval {name}")
             timings[name] = time.perf_counter() - t0
             stages.finish(name, {**ev, **result})
             write_run_log(out, stages.state["done"], cfg.wandb)

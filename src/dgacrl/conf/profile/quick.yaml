@@ -10,8 +10,8 @@ bc_steps: 1000          # paper 30k; the policy update of each iteration uses th
 iterations: 2           # paper 2
 rollouts_per_iter: 20   # paper 20
 finetune_steps: 100     # paper 8k
-stage_eval_episodes: 50 # success of each stage's policy (the same eval seeds for every stage)
-eval_episodes: 50       # final evaluation (eval seeds; the last stage's evaluation when the counts agree)
+stage_eval_episodes: 10 # success of the intermediate iterations' policies (eval seeds)
+eval_episodes: 50       # the BC stage and the final policy (the last iteration's), on the same eval seeds
 repair_stride: 5        # DGAC on every 5th failed state (the deployment's replanning interval)
 batch_size: 32
 probe_states: 0         # the probe (~6.6 CPU-s per state) would break the 15-minute budget; dgacrl probe run=DIR
