@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
         if no_command:
             logger.info("dgacrl: no command given, running the README's main job `dgacrl improve` on its defaults: Box "
                         "on the Franka, quick profile (record human videos, pretrain, adapt, BC on 25 demos, 2 DGAC "
-                        "iterations, evaluation), about 13-15 minutes on 2 CPU cores, results in outputs/DATE/TIME/. "
+                        "iterations, evaluation), about 14-16 minutes on 2 CPU cores, results in outputs/DATE/TIME/. "
                         "`dgacrl help` lists the commands.")
         try:
             cmd.run(to_typed(cfg, cmd.schema))
