@@ -36,6 +36,9 @@ def test_dgac_run_writes_results_report_and_resumes(pretrained, tmp_path):
     res = _improve(pretrained, out, "dgac", "dgac.delta_v=2.0", "dgac.delta_s=0.0", "profile.probe_states=2")
     assert res["method"] == "dgac" and res["task"] == "box" and res["robot"] == "franka"
     assert set(res["stages"]) == {"bc", "iter1"} and res["eval_episodes"] == 2
+    # BC and the last iteration (the final policy) on eval_episodes, the same seeds: the final reuses the last's
+    assert res["stages"]["bc"]["episodes"] == res["stages"]["iter1"]["episodes"] == 2
+    assert res["final"]["successes"] == res["stages"]["iter1"]["successes"]
     assert 0 <= res["final"]["success_rate"] <= 1 and len(res["final"]["ci95"]) == 2
     d = res["dgac"]
     assert d["failed_states"] >= d["recoverable"] >= d["repaired"] and d["corrections_per_s"] > 0

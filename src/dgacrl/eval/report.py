@@ -33,7 +33,7 @@ def verdict(results: dict) -> str:
     if results.get("profile") == "quick":
         text += (". The quick profile is too small to expect an improvement: its budgets are a small fraction of the "
                  "paper's, sized to run in minutes (src/dgacrl/conf/profile/quick.yaml), and even the larger profiles "
-                 "measured in docs/results.md show no gain of DGAC over its BC start on this simulated Box task; "
+                 "measured in docs/results.md show no gain of DGAC over its BC start (Box / Franka, 3 seeds); "
                  "measure the method with profile=default over 3 seeds")
     return text + "."
 
