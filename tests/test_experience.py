@@ -106,6 +106,68 @@ def test_episodes_feed_episode_windows(tmp_path):
             window_index(ds, torch.tensor([3]), torch.tensor([4]))
 
 
+def _assert_same_windows(a, b, n=None):
+    idx = torch.arange(len(b)) if n is None else n
+    wa, wb = a.__getitems__(idx), b.__getitems__(idx)
+    assert set(wa.keys(True, True)) == set(wb.keys(True, True))
+    for k in wb.keys(True, True):
+        assert wa[k].dtype == wb[k].dtype and torch.equal(wa[k], wb[k]), k
+
+
+def test_windows_read_in_place_equal_the_copied_episodes(tmp_path):
+    """EpisodeWindows.from_store reads D_succ / D_fail in the store's memmap storage: the same windows as the
+    episodes copied into memory, with no copy of the frames (the dataset's leaves are the storage's memory)."""
+    with _store(tmp_path / "s") as store:
+        _fill(store)
+        copied = EpisodeWindows(store.episodes("success") + store.episodes("fail"), CFG)
+        in_place = EpisodeWindows.from_store(store, ("success", "fail"), CFG)
+        assert in_place.in_place and not copied.in_place and len(in_place) == len(copied) == 22
+        assert store_episode_ids(in_place).tolist() == [0, 2, 1, 3]
+        assert torch.equal(in_place.ep_start, copied.ep_start) and torch.equal(in_place.ep_success, copied.ep_success)
+        _assert_same_windows(in_place, copied)
+        _assert_same_windows(in_place, copied, torch.tensor([21, 0, 13, 5, 12, 14]))  # across the two splits
+        for k in (keys.ACTION, keys.TRACKS, keys.TOKEN_MASK):
+            assert torch.equal(in_place.field(k), copied.frames[k]), k
+        assert torch.equal(in_place.frames[keys.WRIST], copied.frames[keys.WRIST])
+        torch.testing.assert_close(in_place.action_stats(), copied.action_stats())
+        storage = store.buffer("success").storage._storage[keys.TOKENS]
+        assert in_place._parts[0][keys.TOKENS].untyped_storage().data_ptr() == storage.untyped_storage().data_ptr()
+        # a filter by source, as the BC stage reads the demos
+        demos = EpisodeWindows.from_store(store, ("success",), CFG, sources="demo")
+        _assert_same_windows(demos, EpisodeWindows(store.episodes("success", sources="demo"), CFG))
+        ds = EpisodeWindows.from_store(store, ("success", "fail"), CFG, sources="rollout_iter1")
+        assert store_episode_ids(ds).tolist() == [2, 1, 3] and len(ds) == 16
+        _assert_same_windows(ds, EpisodeWindows(store.episodes("success", sources="rollout_iter1")
+                                                + store.episodes("fail", sources="rollout_iter1"), CFG))
+        with pytest.raises(ExperienceStoreError, match="has no episodes with source"):
+            EpisodeWindows.from_store(store, ("success",), CFG, sources="nothing")
+
+
+def test_repair_labels_are_d_repair(tmp_path):
+    """What the policy trains on from D_repair: DGAC's chunk at the repaired windows of the in-place dataset."""
+    with _store(tmp_path / "s") as store:
+        _fill(store)
+        store.add_repairs(_repairs(store, n_repaired=2))
+        ds = EpisodeWindows.from_store(store, ("success", "fail"), CFG)
+        chunk, relabeled = experience.repair_labels(ds, store.repairs())
+        rep = store.repairs()
+        g = window_index(ds, rep[keys.EPISODE], rep[keys.STEP])
+        assert relabeled.nonzero().flatten().tolist() == g[:2].tolist() == [13, 14]
+        assert torch.equal(chunk[g[:2]], rep[keys.ACTION_CHUNK][:2]) and not chunk[~relabeled].any()
+        # the iteration trains on D_repair, and refuses a D_repair that is not its own relabeling
+        from dgacrl.improve.iteration import training_repairs
+
+        relabels = {"index": g, "repaired": rep[keys.REPAIRED]}
+        got_chunk, got_rel = training_repairs(store, ds, relabels)
+        assert torch.equal(got_chunk, chunk) and torch.equal(got_rel, relabeled)
+        with pytest.raises(ExperienceStoreError, match="changed behind the iteration"):
+            training_repairs(store, ds, {"index": g[:1], "repaired": rep[keys.REPAIRED][:1]})
+        store.clear_repairs()
+        with pytest.raises(ExperienceStoreError, match="changed behind the iteration"):
+            training_repairs(store, ds, relabels)
+        assert training_repairs(store, ds, {"index": g[:0], "repaired": rep[keys.REPAIRED][:0]}) == (None, None)
+
+
 def test_round_trip_and_resume(tmp_path):
     root = tmp_path / "s"
     store = _store(root)
@@ -369,3 +431,16 @@ def test_remove_episodes_of_later_iterations(tmp_path, monkeypatch):
                 assert g[1] == meta
                 _assert_same_episode(g, (td, {k: v for k, v in meta.items() if k != keys.EPISODE}))
         assert store.repairs()[keys.EPISODE].unique().tolist() == [1]
+
+
+def test_bench_windows_tool_compares_in_place_with_copied(tmp_path, capsys):
+    from tools.bench_windows import main
+
+    with _store(tmp_path / "s") as store:
+        _fill(store)
+    rows = main([str(tmp_path / "s"), "--batches", "3", "--batch-size", "4", "--rounds", "1", "--history", "4",
+                 "--chunk", "5"])
+    assert rows["same_windows"] and rows["windows"] == 22 and rows["splits"] == ["success", "fail"]
+    assert rows["in_place_over_copied"] > 0 and "same windows: True" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="not an experience store"):
+        main([str(tmp_path)])

@@ -109,3 +109,34 @@ def test_state_resume_descends_from_above_the_object(failed):  # noqa: F811
 
     with pytest.raises(ValueError, match="no phase 'fly'"):
         make_expert(env).start_at("fly")
+
+
+def test_planned_correction_closes_on_the_command_that_reaches_the_contact():
+    """``PlannedCorrection.act``: the planned motion's commands, then, from the step the pre-contact motion ends, the
+    command of that step (not the one before) with the hand closed for a grasp contact, held after."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from dgacrl.improve.oracle import PlannedCorrection
+
+    class Motion:  # three planned commands; done after the third
+        expert = True
+        def __init__(self):
+            self.steps = 0
+        @property
+        def pre_contact_done(self):
+            return self.steps >= 3
+        def act(self, obs):
+            self.steps += 1
+            return np.full(20, float(self.steps), np.float32)
+
+    pc = PlannedCorrection.__new__(PlannedCorrection)
+    pc.contact, pc.controller, pc._last = SimpleNamespace(closure=0.0), Motion(), None
+    obs = {keys.WRIST: np.zeros(20, np.float32)}
+    got = [pc.act(obs) for _ in range(5)]
+    assert got[0][0] == 1.0 and got[1][0] == 2.0 and got[1][9] == 2.0  # the motion, the hand as planned
+    assert got[2][0] == 3.0 and got[2][9] == got[2][19] == 1.0  # its last command, closed
+    assert all(np.array_equal(g, got[2]) for g in got[3:])  # held
+    pc.contact, pc.controller, pc._last = SimpleNamespace(closure=1.0), Motion(), None  # not a grasp: no closing
+    assert [float(pc.act(obs)[9]) for _ in range(4)] == [1.0, 2.0, 3.0, 3.0]

@@ -323,8 +323,8 @@ def main(argv=None) -> int:
             relabels["action_chunk"] = offset_chunks(relabels["action_chunk"], args.oracle_offset / 100, cfg.seed)
         if args.before is not None:
             relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.before)
-        repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume, "episodes": args.oracle_episodes,
-                        "offset_cm": args.oracle_offset,
+        repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume if controller == "expert" else None,
+                        "episodes": args.oracle_episodes, "offset_cm": args.oracle_offset,
                         "before": args.before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)
     oracle_distance = None

@@ -162,6 +162,17 @@ def unpack_action(a: Tensor) -> tuple[Tensor, Tensor]:
     return hand_slot(a, 0), hand_slot(a, 1)
 
 
+#: The closure entries of both hands in an action ``[20]``.
+CLOSURES = tuple(k * HAND_DIM + CLOSURE for k in range(NUM_HANDS))
+
+
+def close_hands(action, closure: float = 1.0):
+    """``[..., 20]`` (ndarray or tensor) -> a copy with both hands' closure set to ``closure`` (1: closed)."""
+    out = action.copy() if isinstance(action, np.ndarray) else action.clone()
+    out[..., list(CLOSURES)] = closure
+    return out
+
+
 def hand_slot(a: Tensor, k: int) -> Tensor:
     """``[..., 20] -> [..., 10]``: hand ``k`` in ``{0, 1}``, i.e. ``a[..., 10k : 10k + 10]``."""
     if a.shape[-1] != ACTION_DIM:

@@ -172,6 +172,20 @@ def relabeled_windows(dataset: EpisodeWindows, repairs: TensorDictBase) -> Tenso
     return td
 
 
+def repair_labels(dataset: EpisodeWindows, repairs: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """D_repair as per-window labels of ``dataset`` (built from the same store): ``action_chunk [N, H, 20]``
+    (DGAC's chunk at the repaired windows, zeros elsewhere) and ``relabeled [N]`` (True where a window was
+    repaired), the inputs of ``LabeledWindows``."""
+    n, H = len(dataset), dataset.cfg.chunk
+    chunk, relabeled = torch.zeros(n, H, 20), torch.zeros(n, dtype=torch.bool)
+    if repairs.batch_size[0]:
+        rep = repairs[keys.REPAIRED].to(torch.bool)
+        g = window_index(dataset, repairs[keys.EPISODE][rep], repairs[keys.STEP][rep])
+        chunk[g] = repairs[keys.ACTION_CHUNK][rep].float()
+        relabeled[g] = True
+    return chunk, relabeled
+
+
 class ExperienceStore:
     """D_succ / D_fail / D_repair on persistent memory-mapped TorchRL buffers (module docstring).
 
@@ -434,11 +448,16 @@ class ExperienceStore:
         the first frame in its buffer), by id."""
         return [dict(r) for r in self._state["episodes"] if split is None or r["store_split"] == split]
 
-    def episodes(self, split: str, sources: str | tuple | list | None = None,
-                 require: bool = False) -> list[tuple[TensorDict, dict]]:
-        """Whole episodes of ``split`` ("success"/"fail"), optionally only those whose ``source`` is in
-        ``sources``: ``[(TensorDict [T] of the stored fields, meta with its store id "episode")]``, the
-        input of ``EpisodeWindows``. ``require``: raise if there are none."""
+    @property
+    def dims(self) -> dict | None:
+        """The symbolic sizes (Lz, D, Lp, ...) of the stored fields (None before the first episode)."""
+        return None if self._state["dims"] is None else dict(self._state["dims"])
+
+    def episode_slices(self, split: str, sources: str | tuple | list | None = None,
+                       require: bool = False) -> list[tuple[int, int, dict]]:
+        """Where the episodes of ``split`` ("success"/"fail") lie in its buffer, by id, optionally only those
+        whose ``source`` is in ``sources``: ``[(first frame, length, meta with its store id "episode")]``.
+        ``require``: raise if there are none."""
         self._check_open()
         if split not in (SUCCESS, FAIL):
             raise ValueError(f"episodes are stored in the 'success' and 'fail' splits, got split={split!r}.")
@@ -449,18 +468,34 @@ class ExperienceStore:
             what = f" with source in {list(sources)}" if sources is not None else ""
             hint = " (add the demos first: source='demo')" if split == SUCCESS else ""
             raise ExperienceStoreError(f"D_{split} of the store at {self.root} has no episodes{what}{hint}.")
+        return [(r["store_start"], r["length"], {k: v for k, v in r.items() if k not in _RECORD_KEYS}) for r in recs]
+
+    def frames(self, split: str) -> TensorDictBase:
+        """The frames of "success"/"fail" ``[num_frames]`` in place: a view of the buffer's memory-mapped
+        storage, not a copy (``EpisodeWindows.from_store`` reads it). Read it, do not write it; it is valid
+        while the store is open and no episode is removed."""
+        self._check_open()
+        if split not in (SUCCESS, FAIL):
+            raise ValueError(f"frames are stored in the 'success' and 'fail' splits, got split={split!r}.")
         storage = self._buffers[split].storage
-        out = []
-        for r in recs:
-            td = storage[r["store_start"]: r["store_start"] + r["length"]].select(*self._state["fields"]).clone()
-            out.append((td, {k: v for k, v in r.items() if k not in _RECORD_KEYS}))
-        return out
+        if not len(storage):
+            raise ExperienceStoreError(f"D_{split} of the store at {self.root} is empty.")
+        return storage._storage[: len(storage)]
+
+    def episodes(self, split: str, sources: str | tuple | list | None = None,
+                 require: bool = False) -> list[tuple[TensorDict, dict]]:
+        """Whole episodes of ``split`` ("success"/"fail"), optionally only those whose ``source`` is in
+        ``sources``: ``[(TensorDict [T] of the stored fields, meta with its store id "episode")]``, copies in
+        memory (``EpisodeWindows.from_store`` reads them in place). ``require``: raise if there are none."""
+        slices = self.episode_slices(split, sources, require)
+        storage = self._buffers[split].storage
+        return [(storage[s: s + n].select(*self._state["fields"]).clone(), meta) for s, n, meta in slices]
 
     def windows(self, split: str, cfg: WindowConfig | None = None, vocab=None,
                 sources: str | tuple | list | None = None) -> EpisodeWindows:
-        """``EpisodeWindows`` over the episodes of ``split`` (raises if there are none). Pass the same
-        ``vocab`` for every split so instruction ids agree."""
-        return EpisodeWindows(self.episodes(split, sources, require=True), cfg or WindowConfig(), vocab=vocab)
+        """``EpisodeWindows`` over the episodes of ``split``, read in place (``EpisodeWindows.from_store``; raises
+        if there are none). Pass the same ``vocab`` for every split so instruction ids agree."""
+        return EpisodeWindows.from_store(self, (split,), cfg or WindowConfig(), vocab=vocab, sources=sources)
 
     def buffer(self, split: str) -> TensorDictReplayBuffer:
         """The TorchRL buffer of a split, for sampling (add data through the store, not the buffer)."""

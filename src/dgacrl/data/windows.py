@@ -10,7 +10,9 @@ For a frame t of an episode with frames 0..T (T = last frame) and history H', ch
 - for the TD term: ``reward`` r_t, ``done`` (t = T) and ``next`` = the value inputs at t+1.
 
 All episodes are concatenated once into flat tensors; a batch is gathered with index arithmetic
-(``__getitems__``), so the DataLoader does no per-sample Python work.
+(``__getitems__``), so the DataLoader does no per-sample Python work. ``EpisodeWindows.from_store`` reads the
+episodes of an ``ExperienceStore`` in place instead: the flat frames are the store's memory-mapped TorchRL
+storages, and a batch gathers its rows from them (no second copy of D_succ / D_fail in memory).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ from torch.utils.data import Dataset
 from dgacrl import keys
 from dgacrl.data.episode import load_episode, validate_tensordict
 from dgacrl.models.language import InstructionVocab
+
+#: The per-frame episode fields windows are cut from.
+WINDOW_FIELDS = (keys.TOKENS, keys.TOKEN_MASK, keys.TRACKS, keys.TRACK_VISIBLE, keys.WRIST, keys.ACTION, keys.REWARD)
 
 
 @dataclass(frozen=True)
@@ -57,37 +62,93 @@ class EpisodeWindows(Dataset):
     def __init__(self, episodes: list, cfg: WindowConfig = WindowConfig(), vocab: InstructionVocab | None = None):
         if not episodes:
             raise ValueError("EpisodeWindows needs at least one episode.")
-        self.cfg = cfg
         loaded = [load_episode(e) if isinstance(e, (str, Path)) else e for e in episodes]
-        self.vocab = vocab if vocab is not None else InstructionVocab(
-            dict.fromkeys(m["instruction"] for _, m in loaded))
         dims = None
-        tds, starts, lengths, instr, success = [], [], [], [], []
-        offset = 0
         for i, (td, meta) in enumerate(loaded):
             dims = validate_tensordict(td, meta, where=f"episode {i}", dims=dims and {
                 k: v for k, v in dims.items() if k != "T"})
-            instr.append(self.vocab.id(meta["instruction"]))
-            success.append(bool(meta["success"]))
-            T = td.batch_size[0]
-            tds.append(td.select(keys.TOKENS, keys.TOKEN_MASK, keys.TRACKS, keys.TRACK_VISIBLE, keys.WRIST,
-                                 keys.ACTION, keys.REWARD).to_tensordict())
-            starts.append(offset)
-            lengths.append(T)
-            offset += T
-        self.dims = dims
-        self.frames = torch.cat(tds, dim=0)
-        self.ep_start = torch.tensor(starts)
+        self._index(cfg, vocab, [m for _, m in loaded], [td.batch_size[0] for td, _ in loaded], dims)
+        self.frames = torch.cat([td.select(*WINDOW_FIELDS).to_tensordict() for td, _ in loaded], dim=0)
+
+    @classmethod
+    def from_store(cls, store, splits: tuple[str, ...] = ("success", "fail"), cfg: WindowConfig = WindowConfig(),
+                   vocab: InstructionVocab | None = None, sources: str | tuple | list | None = None,
+                   require: bool = True) -> EpisodeWindows:
+        """The windows of the episodes of ``splits`` of an ``ExperienceStore`` (``data/experience.py``), read in
+        place: the frames stay in the store's memory-mapped TorchRL storages and each batch gathers its rows
+        from them. The same windows, in the same order (the splits as given, each split's episodes by id), as
+        ``EpisodeWindows(store.episodes(split, sources) + ...)``, which copies every episode. ``sources``
+        filters by ``meta["source"]``; ``require``: raise if the first split has none. Valid while the store is
+        open and holds these episodes (adding episodes moves no stored frame; ``remove_episodes`` does)."""
+        parts, rows, part_of, metas, lengths = [], [], [], [], []
+        for i, split in enumerate(splits):
+            slices = store.episode_slices(split, sources, require=require and i == 0)
+            if not slices:
+                continue
+            view = store.frames(split)  # memory-mapped leaves, read as plain tensors (same memory, faster indexing)
+            parts.append({k: view[k].as_subclass(torch.Tensor) for k in WINDOW_FIELDS})
+            for start, length, meta in slices:
+                rows.append(torch.arange(start, start + length))
+                metas.append(meta)
+                lengths.append(length)
+            part_of.append(torch.full((sum(n for _, n, _ in slices),), len(parts) - 1, dtype=torch.long))
+        if not metas:
+            raise ValueError(f"EpisodeWindows.from_store: the splits {list(splits)} of {store.root} hold no "
+                             f"episodes{'' if sources is None else f' with source in {sources}'}.")
+        self = cls.__new__(cls)
+        self._index(cfg, vocab, metas, lengths, store.dims)
+        self._parts, self._row, self._part = parts, torch.cat(rows), torch.cat(part_of)
+        return self
+
+    def _index(self, cfg: WindowConfig, vocab: InstructionVocab | None, metas: list[dict], lengths: list[int],
+               dims: dict | None) -> None:
+        """The episode bookkeeping: global frame i of the dataset is frame ``frame_step[i]`` of episode
+        ``frame_episode[i]``; episodes are laid out in order."""
+        self.cfg, self.dims, self.metas = cfg, dims, list(metas)
+        self.vocab = vocab if vocab is not None else InstructionVocab(dict.fromkeys(m["instruction"] for m in metas))
         self.ep_len = torch.tensor(lengths)
-        self.ep_instruction = torch.tensor(instr)
-        self.ep_success = torch.tensor(success)
+        self.ep_start = torch.cumsum(self.ep_len, 0) - self.ep_len
+        self.ep_instruction = torch.tensor([self.vocab.id(m["instruction"]) for m in metas])
+        self.ep_success = torch.tensor([bool(m["success"]) for m in metas])
         self.frame_episode = torch.repeat_interleave(torch.arange(len(lengths)), self.ep_len)
         #: [N] each window's step t within its episode
-        self.frame_step = torch.arange(offset) - self.ep_start[self.frame_episode]
-        self.metas = [m for _, m in loaded]
+        self.frame_step = torch.arange(int(self.ep_len.sum())) - self.ep_start[self.frame_episode]
+
+    @property
+    def frames(self) -> TensorDict:
+        """All frames ``[N]`` of ``WINDOW_FIELDS`` as one TensorDict. For a dataset read from a store this is a
+        copy (``field`` reads one field, ``__getitems__`` a batch, without one)."""
+        if self._row is None:
+            return self._parts[0]
+        return TensorDict({k: self.field(k) for k in WINDOW_FIELDS}, batch_size=[len(self)])
+
+    @frames.setter
+    def frames(self, frames: TensorDict) -> None:
+        self._parts, self._row, self._part = [frames], None, None
+
+    @property
+    def in_place(self) -> bool:
+        """True when the frames are read from a store's storage (``from_store``), not held in memory."""
+        return self._row is not None
+
+    def field(self, key: str, index=None) -> torch.Tensor:
+        """One per-frame field at global frame indices ``index`` (any shape; None: every frame), ``[*index.shape,
+        ...]``."""
+        if self._row is None:  # in memory: the stored tensor itself for index=None
+            return self._parts[0][key] if index is None else self._parts[0][key][torch.as_tensor(index, dtype=torch.long)]
+        idx = torch.arange(len(self)) if index is None else torch.as_tensor(index, dtype=torch.long)
+        rows, part = self._row[idx], self._part[idx]
+        if len(self._parts) == 1:
+            return self._parts[0][key][rows]
+        first = self._parts[0][key]
+        out = torch.empty((*idx.shape, *first.shape[1:]), dtype=first.dtype)
+        for p, frames in enumerate(self._parts):
+            m = part == p
+            out[m] = frames[key][rows[m]]
+        return out
 
     def __len__(self) -> int:
-        return self.frames.batch_size[0]
+        return int(self.frame_episode.shape[0])
 
     @property
     def num_episodes(self) -> int:
@@ -99,11 +160,32 @@ class EpisodeWindows(Dataset):
     def __getitems__(self, indices) -> TensorDict:
         """Gather a batch of windows ``[B]`` for global frame indices."""
         g = torch.as_tensor(indices, dtype=torch.long)
+        if self._row is None:
+            return self._gather(g, self.field)
+        # in place: every frame of a window lies in its episode's split, so each split's windows are gathered
+        # from its storage alone, then put back in the order asked
+        part = self._part[g]
+        if len(self._parts) == 1 or bool((part == part[0]).all()):
+            frames, rows = self._parts[int(part[0]) if len(g) else 0], self._row
+            return self._gather(g, lambda key, idx: frames[key][rows[idx]])
+        masks = [(self._parts[p], part == p) for p in part.unique().tolist()]
+        rows = self._row
+
+        def take(key, idx):  # idx [B, ...]: window b's frames all in split part[b]
+            first = masks[0][0][key]
+            out = torch.empty((*idx.shape, *first.shape[1:]), dtype=first.dtype)
+            for frames, m in masks:
+                out[m] = frames[key][rows[idx[m]]]
+            return out
+
+        return self._gather(g, take)
+
+    def _gather(self, g: torch.Tensor, take) -> TensorDict:
+        """The windows ``[B]`` at global frame indices ``g``; ``take(key, index)`` reads a field's frames."""
         H, Hp, gamma = self.cfg.chunk, self.cfg.history, self.cfg.gamma
         ep = self.frame_episode[g]
         s, T = self.ep_start[ep], self.ep_len[ep]
         last = s + T - 1  # global index of the last frame
-        f = self.frames
 
         hist = (g[:, None] - Hp + 1 + torch.arange(Hp)).clamp(min=s[:, None])  # [B, H']
         chunk_raw = g[:, None] + torch.arange(H)
@@ -114,40 +196,40 @@ class EpisodeWindows(Dataset):
         nxt_hist = (nxt[:, None] - Hp + 1 + torch.arange(Hp)).clamp(min=s[:, None])
 
         def points(idx):  # [B, H'] frame indices -> P [B, Lp, H', 3], visible [B, Lp, H']
-            return f[keys.TRACKS][idx].transpose(1, 2), f[keys.TRACK_VISIBLE][idx].transpose(1, 2)
+            return take(keys.TRACKS, idx).transpose(1, 2), take(keys.TRACK_VISIBLE, idx).transpose(1, 2)
 
         P, P_vis = points(hist)
         P_fut, _ = points(fut_hist)
         P_next, P_next_vis = points(nxt_hist)
         t_local = g - s
-        r_T = f[keys.REWARD][last]
+        r_T = take(keys.REWARD, last)
         B = len(g)
         td = TensorDict({
-            keys.HIST_TOKENS: f[keys.TOKENS][hist],
-            keys.HIST_TOKEN_MASK: f[keys.TOKEN_MASK][hist],
-            keys.HIST_WRIST: f[keys.WRIST][hist],
-            keys.TOKENS: f[keys.TOKENS][g],
-            keys.TOKEN_MASK: f[keys.TOKEN_MASK][g],
+            keys.HIST_TOKENS: take(keys.TOKENS, hist),
+            keys.HIST_TOKEN_MASK: take(keys.TOKEN_MASK, hist),
+            keys.HIST_WRIST: take(keys.WRIST, hist),
+            keys.TOKENS: take(keys.TOKENS, g),
+            keys.TOKEN_MASK: take(keys.TOKEN_MASK, g),
             keys.POINTS: P,
             keys.POINT_VISIBLE: P_vis,
-            keys.WRIST: f[keys.WRIST][g],
-            keys.ACTION_CHUNK: f[keys.ACTION][chunk],
+            keys.WRIST: take(keys.WRIST, g),
+            keys.ACTION_CHUNK: take(keys.ACTION, chunk),
             keys.ACTION_MASK: chunk_raw <= last[:, None],
-            keys.FUTURE_TOKENS: f[keys.TOKENS][fut],
+            keys.FUTURE_TOKENS: take(keys.TOKENS, fut),
             keys.FUTURE_POINTS: P_fut,
             keys.INSTRUCTION_ID: self.ep_instruction[ep],
             keys.INDICATOR: torch.full((B,), self.cfg.indicator, dtype=torch.long),
             keys.VALUE_TARGET: gamma ** (T - 1 - t_local).float() * r_T,
-            keys.REWARD: f[keys.REWARD][g],
+            keys.REWARD: take(keys.REWARD, g),
             keys.DONE: g == last,
             keys.EPISODE: ep,
             keys.STEP: t_local,
             keys.NEXT: TensorDict({
-                keys.TOKENS: f[keys.TOKENS][nxt],
-                keys.TOKEN_MASK: f[keys.TOKEN_MASK][nxt],
+                keys.TOKENS: take(keys.TOKENS, nxt),
+                keys.TOKEN_MASK: take(keys.TOKEN_MASK, nxt),
                 keys.POINTS: P_next,
                 keys.POINT_VISIBLE: P_next_vis,
-                keys.WRIST: f[keys.WRIST][nxt],
+                keys.WRIST: take(keys.WRIST, nxt),
                 keys.INSTRUCTION_ID: self.ep_instruction[ep],
             }, batch_size=[B]),
         }, batch_size=[B])
@@ -160,7 +242,7 @@ class EpisodeWindows(Dataset):
 
     def action_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-dimension mean and std of the actions ``[20]`` (for normalizers)."""
-        a = self.frames[keys.ACTION]
+        a = self.field(keys.ACTION)
         return a.mean(0), a.std(0)
 
 

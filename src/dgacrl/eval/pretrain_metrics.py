@@ -54,7 +54,7 @@ def dynamics_metrics(dynamics, ds: EpisodeWindows, max_windows: int = 512, seed:
     from dgacrl.world_state import effector_point_count
 
     steps = DGACConfig().dynamics_steps if steps is None else steps
-    n_eff = effector_point_count(ds.frames[keys.TOKENS][0])
+    n_eff = effector_point_count(ds.field(keys.TOKENS, [0])[0])
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(ds), generator=g)[:max_windows]
     rows = {"model": [], "copy": [], "cv": [], "shuf": []} | ({"per_object": []} if baseline is not None else {})

@@ -37,6 +37,7 @@ from dataclasses import replace
 import numpy as np
 
 from dgacrl import keys
+from dgacrl.geometry import CLOSURE, close_hands
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 
 EVENTS = ("retarget", "closure_early", "closure_late", "near_miss", "regrasp", "drop")
@@ -180,10 +181,9 @@ class VariedExpert:
             if i in self._late:
                 self.counts["closure_late"] += 1
         if i in self._late and self._in_phase < self._late[i] and self._closure is not None:
-            action = action.copy()
-            action[9] = action[19] = self._closure
+            action = close_hands(action, self._closure)
         else:
-            self._closure = float(action[9])
+            self._closure = float(action[CLOSURE])
         self._in_phase += 1
         self._steps += 1
         return action

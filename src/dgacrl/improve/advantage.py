@@ -198,7 +198,7 @@ def window_terms(value: ValueFn, dataset: EpisodeWindows, indices: Tensor | None
         raise ValueError(f"the advantage horizon must be >= 1 step, got {h}.")
     ep = dataset.frame_episode[g]
     last = dataset.ep_start[ep] + dataset.ep_len[ep] - 1
-    reward = dataset.frames[keys.REWARD].double()
+    reward = dataset.field(keys.REWARD).double()
     csum = torch.cat([reward.new_zeros(1), reward.cumsum(0)])  # csum[i] = sum(reward[:i])
     end = torch.minimum(g + h, last)
     reward_sum = (csum[end + 1] - csum[g + 1]).float()  # frames t+1 .. end
@@ -207,7 +207,7 @@ def window_terms(value: ValueFn, dataset: EpisodeWindows, indices: Tensor | None
     need = torch.unique(torch.cat([g, nxt[~done_within]]))
     vpsi = torch.full((n,), float("nan"))
     vpsi[need] = frame_values(value, dataset, need, batch_size)
-    togo = vpsi - dataset.frames[keys.REWARD].float()
+    togo = vpsi - dataset.field(keys.REWARD).float()
     nan = torch.full_like(reward_sum, float("nan"))
     return WindowTerms(reward_sum=reward_sum, v_t=togo[g], v_end=torch.where(done_within, nan, togo[nxt]),
                        vpsi_t=vpsi[g], vpsi_end=torch.where(done_within, nan, vpsi[nxt]), done_within=done_within,
@@ -400,7 +400,7 @@ def replay_subgoals(env, dataset: EpisodeWindows) -> Tensor:
     import numpy as np
 
     out = torch.zeros(len(dataset), dtype=torch.long)
-    wrist, action = dataset.frames[keys.WRIST].numpy(), dataset.frames[keys.ACTION].numpy()
+    wrist, action = dataset.field(keys.WRIST).numpy(), dataset.field(keys.ACTION).numpy()
     for e in range(dataset.num_episodes):
         s, T, meta = int(dataset.ep_start[e]), int(dataset.ep_len[e]), dataset.metas[e]
         obs, info = env.reset(seed=int(meta["seed"]))

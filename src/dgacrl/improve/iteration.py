@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from dgacrl import keys
+from dgacrl.data.experience import FAIL, SUCCESS
 from dgacrl.data.windows import EpisodeWindows, LabeledWindows
 from dgacrl.improve.crossfit import CrossFitValue, crossfit_report, fit_crossfit_values
 from dgacrl.improve.methods import EXPERT_REPAIR, Method, extraction_steps
@@ -261,7 +262,7 @@ def extraction_labels(cfg, method: Method, models, all_set: EpisodeWindows, rela
         from dgacrl.envs import make_env
 
         env = make_env(cfg.task, cfg.robot, obs={"history": all_set.cfg.history,
-                                                 "n_points": int(all_set.frames[keys.TRACKS].shape[1])})
+                                                 "n_points": int(all_set.field(keys.TRACKS, [0]).shape[1])})
         try:
             subgoal = A.replay_subgoals(env, all_set)
         finally:
@@ -335,8 +336,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
         prog.mark("rollouts", rollouts)
     log(f"iter{k}: rollouts {rollouts['successes']}/{rollouts['episodes']} succeeded; store {store.counts()}")
 
-    all_eps = store.episodes("success", require=True) + store.episodes("fail")
-    all_set = EpisodeWindows(all_eps, replace(window, indicator=1), vocab)
+    all_set = EpisodeWindows.from_store(store, (SUCCESS, FAIL), replace(window, indicator=1), vocab)  # read in place
 
     crossfit = None
     if method.uses_values:  # f and V of this iteration (success-filtered BC needs neither)
@@ -384,13 +384,7 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
         log(f"iter{k}: counterfactual probe on {cfg.profile.probe_states} held-out states")
         probe = iteration_probe(cfg, dgac_models, info, store, out, guidance)
 
-    N = len(all_set)
-    chunk = relabeled = None
-    if len(relabels["index"]):
-        chunk = torch.zeros(N, window.chunk, 20)
-        relabeled = torch.zeros(N, dtype=torch.bool)
-        chunk[relabels["index"]] = relabels["action_chunk"]
-        relabeled[relabels["index"]] = relabels["repaired"]
+    chunk, relabeled = training_repairs(store, all_set, relabels)
     idx = extraction_windows(method, all_set, relabeled)
 
     def subset(x):
@@ -414,6 +408,34 @@ def run_iteration(cfg, method: Method, k: int, store, current: Path, init: Path,
     if probe is not None:
         summary["probe"] = probe
     return summary
+
+
+def training_repairs(store, all_set: EpisodeWindows, relabels: dict) -> tuple:
+    """What the policy trains on from D_repair: ``(action_chunk [N, H, 20], relabeled [N])`` over ``all_set``, read
+    from the store's D_repair (``data/experience.repair_labels``), or ``(None, None)`` when it is empty. Raises if
+    D_repair is not this iteration's relabeling ``relabels`` (other windows or other repaired flags), e.g. a store
+    changed behind a resumed iteration."""
+    from dgacrl.data.experience import ExperienceStoreError, repair_labels
+
+    repairs = store.repairs()
+    if not repairs.batch_size[0] and not len(relabels["index"]):
+        return None, None
+    chunk, relabeled = repair_labels(all_set, repairs)
+    expected = torch.zeros(len(all_set), dtype=torch.bool)
+    expected[relabels["index"]] = relabels["repaired"].to(torch.bool)
+    stored = torch.zeros(len(all_set), dtype=torch.bool)
+    if repairs.batch_size[0]:
+        from dgacrl.data.experience import window_index
+
+        stored[window_index(all_set, repairs[keys.EPISODE], repairs[keys.STEP])] = True
+    listed = torch.zeros(len(all_set), dtype=torch.bool)
+    listed[relabels["index"]] = True
+    if not torch.equal(stored, listed) or not torch.equal(relabeled, expected):
+        raise ExperienceStoreError(
+            f"D_repair of the store at {store.root} holds {int(stored.sum())} windows ({int(relabeled.sum())} "
+            f"repaired), but this iteration relabeled {len(relabels['index'])} ({int(expected.sum())} repaired): the "
+            "store was changed behind the iteration. Redo it (`dgacrl improve ... redo=iterK`).")
+    return chunk, relabeled
 
 
 def iteration_probe(cfg, models, info: dict, store, out: Path, guidance: float) -> dict:

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from dgacrl.config import ImproveConfig, ProfileSchema
+from dgacrl.data.experience import SUCCESS
 from dgacrl.data.windows import EpisodeWindows
 from dgacrl.improve.iteration import run_iteration
 from dgacrl.improve.methods import EXPERT_REPAIR, get_method
@@ -455,6 +456,10 @@ def _fill_adapt_cache(cfg: ImproveConfig, pretrained: Path, root: Path) -> Path:
 
 
 # --- helpers of the task stages ----------------------------------------------------------------------
+#: the fields of ``evaluate_policy``'s result (what a stage's evaluation records, ``last_stage_eval`` reuses)
+EVAL_FIELDS = ("success_rate", "successes", "episodes", "ci95", "invalid")
+
+
 def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed: int, guidance: float,
                     desc: str) -> dict:
     """Success of the policy on evaluation seeds ``first_seed, ...`` (≥ EVAL_SEED_BASE)."""
@@ -464,12 +469,8 @@ def evaluate_policy(cfg: ImproveConfig, models, info, episodes: int, first_seed:
     _, stats = record(rollout_env(cfg, info), policy, list(range(first_seed, first_seed + episodes)), "eval",
                       desc=desc, workers=cfg.workers, frames=False)
     lo, hi = stats.ci95
-    return {"success_rate": stats.success_rate, "successes": stats.successes, "episodes": stats.episodes,
-            "ci95": [lo, hi], "invalid": stats.invalid}
-
-
-#: the fields of ``evaluate_policy``'s result
-EVAL_FIELDS = ("success_rate", "successes", "episodes", "ci95", "invalid")
+    return dict(zip(EVAL_FIELDS, (stats.success_rate, stats.successes, stats.episodes, [lo, hi], stats.invalid),
+                    strict=True))
 
 
 def last_stage_eval(stages, method, profile, current: Path) -> dict | None:
@@ -617,8 +618,7 @@ def run_improve(cfg: ImproveConfig) -> dict:
     # --- policy initialization: BC on the demos from the human-pretrained policy, I = 1 ---------------
     bc_bundle = out / "bc" / "models.pt"
     if not stages.done("bc"):
-        demo_set = EpisodeWindows(store.episodes("success", sources="demo", require=True),
-                                  replace(window, indicator=1), vocab)
+        demo_set = EpisodeWindows.from_store(store, (SUCCESS,), replace(window, indicator=1), vocab, sources="demo")
         bc_steps = method.bc_steps(p)
         log(f"BC initialization on {demo_set.num_episodes} demos ({len(demo_set)} windows), {bc_steps} steps")
         policy = timed("bc", lambda: train_policy(cfg, pretrained, demo_set, out / "bc", "bc", bc_steps))

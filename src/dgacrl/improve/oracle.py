@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from dgacrl import keys
+from dgacrl.geometry import close_hands
 from dgacrl.data.windows import EpisodeWindows
 
 #: per task, the expert phase (``Phase.name``) resumed at each subgoal index (``TaskStatus.subgoal``)
@@ -148,13 +149,11 @@ class PlannedCorrection:
     def act(self, obs: dict) -> np.ndarray:
         ctl = self.controller
         if ctl.expert is None or not ctl.pre_contact_done:
-            action = ctl.act(obs)
-            if not ctl.pre_contact_done:
-                self._last = action
-                return action
-        action = (self._last if self._last is not None else np.asarray(obs[keys.WRIST], np.float32)).copy()
-        if self.contact.closure == 0.0:
-            action[9] = action[19] = 1.0  # a grasp: close at the contact
+            action = ctl.act(obs)  # the planned motion's command; on its last step the command that reaches the contact
+        else:
+            action = (self._last if self._last is not None else np.asarray(obs[keys.WRIST], np.float32)).copy()
+        if ctl.pre_contact_done and self.contact.closure == 0.0:
+            action = close_hands(action)  # a grasp: close at the contact
         self._last = action
         return action
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dgacrl import keys
+from dgacrl.geometry import CLOSURE, close_hands
 from dgacrl.experts.variation import EVENTS, VariedExpert
 from dgacrl.experts.waypoints import Phase, WaypointExpert
 from dgacrl.improve.affordances import ContactTarget, scene_objects
@@ -213,6 +214,6 @@ class AdaptationController:
                 wrist = np.asarray(obs[keys.WRIST][:3], dtype=np.float64)
                 self.contact_error = float(np.linalg.norm(wrist - self.contact.position))
             action = np.array(self.actor.act(obs), dtype=np.float32)
-            action[9] = action[19] = self.gripper(self._explored(float(action[9])))
+            action = close_hands(action, self.gripper(self._explored(float(action[CLOSURE]))))
         self.steps += 1
         return action

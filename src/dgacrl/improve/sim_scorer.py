@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from dgacrl import keys
 from dgacrl.data.episode import episode_from_steps
-from dgacrl.data.windows import EpisodeWindows, LiveHistory
+from dgacrl.data.windows import WINDOW_FIELDS, EpisodeWindows, LiveHistory
 
 #: valid ``dgac.scorer`` values; ``learned`` is the method, the others are simulation-only analyses
 SCORERS = ("learned", "simulator", "rollout")
@@ -132,7 +132,8 @@ class Replay:
 
     def _check(self, obs: dict, ep: int, t: int) -> None:
         mine = episode_from_steps([obs], [np.zeros(20, np.float32)], [0.0], self._extrinsics)
-        stored = self.dataset.frames[int(self.dataset.ep_start[ep]) + t]
+        g = int(self.dataset.ep_start[ep]) + t
+        stored = {k: self.dataset.field(k, [g])[0] for k in WINDOW_FIELDS}
         for k in stored.keys():
             if k in (keys.ACTION, keys.REWARD) or k not in mine.keys():
                 continue
@@ -158,7 +159,7 @@ class Replay:
             self.episodes += 1
         else:
             self.base.restore(self._state)  # the scorer executed candidates from the previous snapshot
-        actions = self.dataset.frames[keys.ACTION][int(self.dataset.ep_start[ep]):]
+        actions = self.dataset.field(keys.ACTION, self.dataset.episode_indices(ep))
         while self._t < t:
             self._history.push(self._obs)  # as the deployed policy's history: push o_t, then act
             self._obs, _, terminated, truncated, info = self.env.step(actions[self._t].numpy())
