@@ -203,12 +203,19 @@ def test_extraction_study_tool_reextracts_an_iteration(pretrained, tmp_path, cap
     # a correction planned without the expert: the adaptation controller's pre-contact motion to the afforded contact
     assert study.main([str(out), "--iteration", "1", "--variants", "bc_repair", "--oracle", "planner",
                        "--oracle-stride", "3", "--compare-oracle", "--episodes", "1", "--steps", "2",
-                       "--json", str(table)]) == 0
+                       "--planner-set", "clearance=0.001", "--json", str(table)]) == 0
     res = json.loads(table.read_text())
     rep = res["repair"]
-    assert rep["oracle"] == "planner" and rep["controller"] == "planner"
+    assert rep["oracle"] == "planner" and rep["controller"] == "planner" and rep["planner"] == {"clearance": 0.001}
+    assert rep["resume"] is None  # the planner does not resume the expert
+    base = [str(out), "--iteration", "1", "--variants", "bc_repair"]
+    with pytest.raises(SystemExit, match="not PreContactConfig settings"):
+        study.main([*base, "--oracle", "planner", "--planner-set", "hover_height=1"])
+    with pytest.raises(SystemExit, match="add --oracle planner"):
+        study.main([*base, "--oracle", "expert", "--planner-set", "clearance=0.001"])
     assert rep["corrected"] + rep["unplanned"] <= rep["states"] and rep["corrected"] >= 1
-    assert res["oracle_distance"]["repair_to_expert_cm"] > 0.1  # another motion than the expert's
+    # without the rise to a safe height the planned approach is the scripted expert's own (hover 10 cm, 3.5 cm/step)
+    assert res["oracle_distance"]["repair_to_expert_cm"] < 0.5
     # full DAgger: the expert at every 3rd frame of every rollout, successful ones too, never at a demo's frame
     import torch
 

@@ -190,6 +190,10 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-resume", default="subgoal", choices=("subgoal", "state"),
                     help="where the oracle's expert resumes: the subgoal's first phase, or the phase the demos are "
                          "in at such a state (improve/oracle.resume_expert)")
+    ap.add_argument("--planner-set", action="append", default=[],
+                    help="KEY=VALUE settings of the planner's motion (PreContactConfig of improve/precontact.py) for "
+                         "--oracle planner, e.g. clearance=0.001 (no rise to a safe height: straight to the hover "
+                         "above the contact) yaw_tol=1.0")
     ap.add_argument("--oracle-frame", default="object", choices=("object", "failed"),
                     help="the frame --oracle reference moves the bank's chunks into (dgac.reference_frame)")
     ap.add_argument("--oracle-offset", type=float, default=0.0,
@@ -224,6 +228,17 @@ def main(argv=None) -> int:
     if args.oracle_offset and args.oracle is None:
         raise SystemExit("--oracle-offset moves the oracle's chunks: add --oracle expert (or reference).")
     policy_overrides = parse_assignments(args.policy_set)
+    if args.planner_set:
+        from dataclasses import fields
+
+        from dgacrl.improve.precontact import PreContactConfig
+
+        if args.oracle != "planner":
+            raise SystemExit("--planner-set sets the planner's motion: add --oracle planner.")
+        known = {f.name for f in fields(PreContactConfig)}
+        unknown = sorted(set(parse_assignments(args.planner_set)) - known)
+        if unknown:
+            raise SystemExit(f"--planner-set {unknown}: not PreContactConfig settings; choose from {sorted(known)}.")
     if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
         raise SystemExit(f"--first-seed must keep the episodes in the tuning range {TUNE_SEED_BASE}..+10000.")
 
@@ -311,7 +326,9 @@ def main(argv=None) -> int:
         else:
             states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
         controller = "planner" if args.oracle == "planner" else "expert"
-        relabels, oracle_stats = expert_at(states, resume=args.oracle_resume, controller=controller)
+        relabels, oracle_stats = expert_at(states, resume=args.oracle_resume, controller=controller,
+                                           planner=parse_assignments(args.planner_set) if controller == "planner"
+                                           else None)
         if args.oracle_resume == "state" and controller == "expert":
             expert_chunks = relabels["action_chunk"]
         if args.oracle == "reference":
@@ -324,6 +341,7 @@ def main(argv=None) -> int:
         if args.before is not None:
             relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume if controller == "expert" else None,
+                        "planner": parse_assignments(args.planner_set) if controller == "planner" else None,
                         "episodes": args.oracle_episodes, "offset_cm": args.oracle_offset,
                         "before": args.before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)

@@ -130,21 +130,23 @@ class PlannedCorrection:
     hand and holds, any other contact holds. Planned from the observation alone (the affordance proposer reads the
     object tokens), so a robot could make it; its motion (rise to a safe height, over, down) is not the demos'."""
 
-    def __init__(self, contact):
+    def __init__(self, contact, motion: dict | None = None):
+        """``motion``: ``PreContactConfig`` settings of the motion (its action variation is always off)."""
         from dgacrl.improve.precontact import AdaptationController, PreContactConfig
 
         self.contact = contact
-        self.controller = AdaptationController(contact, None, PreContactConfig(retarget_prob=0.0, near_miss_prob=0.0))
+        cfg = PreContactConfig(**{**(motion or {}), "retarget_prob": 0.0, "near_miss_prob": 0.0})
+        self.controller = AdaptationController(contact, None, cfg)
         self._last: np.ndarray | None = None
 
     @classmethod
-    def plan(cls, env, obs: dict, instruction: str) -> "PlannedCorrection | None":
+    def plan(cls, env, obs: dict, instruction: str, motion: dict | None = None) -> "PlannedCorrection | None":
         """The correction towards the first contact ``AffordanceProposer`` affords ``instruction`` in the scene of
         ``obs`` (``env`` shows the scene); None when none is feasible there (e.g. the object already in the hand)."""
         from dgacrl.improve.proposer import AffordanceProposer
 
         contacts = [c.contact for c in AffordanceProposer().candidates(env, obs) if c.instruction == instruction]
-        return cls(contacts[0]) if contacts else None
+        return cls(contacts[0], motion) if contacts else None
 
     def act(self, obs: dict) -> np.ndarray:
         ctl = self.controller
@@ -159,7 +161,8 @@ class PlannedCorrection:
 
 
 def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end: bool = True,
-                       resume: str = "subgoal", controller: str = "expert") -> tuple[dict, OracleStats]:
+                       resume: str = "subgoal", controller: str = "expert",
+                       planner: dict | None = None) -> tuple[dict, OracleStats]:
     """The expert's chunk at each failed window of ``all_set`` (global window ``index [R]``).
 
     ``env``: the run's gymnasium env (a ``ManipulationEnv``, deterministic replay). Returns ``relabels`` in
@@ -168,7 +171,8 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
     only for terminal frames), ``value_gain [R]`` (zeros: nothing is scored) — plus ``recovered [R]`` and the
     stats. ``to_end``: let the expert go on after the chunk to see whether the state is recoverable; ``resume``:
     where the expert starts (``resume_expert``); ``controller="planner"``: ``PlannedCorrection`` of the episode's
-    instruction instead of the expert (states where it plans nothing stay unrelabeled, counted as ``unplanned``)."""
+    instruction instead of the expert (states where it plans nothing stay unrelabeled, counted as ``unplanned``), its
+    motion set by ``planner`` (``PreContactConfig`` settings; None: the adaptation controller's own)."""
     from dgacrl.improve.sim_scorer import Replay
 
     if controller not in CONTROLLERS:
@@ -192,7 +196,7 @@ def expert_corrections(env, all_set: EpisodeWindows, index: torch.Tensor, to_end
         status = base.task.evaluate(base.model, base.data, base.embodiment)
         subgoals[r] = status.subgoal
         if controller == "planner":
-            expert = PlannedCorrection.plan(env, snap.obs, all_set.metas[int(ep_of[r])]["instruction"])
+            expert = PlannedCorrection.plan(env, snap.obs, all_set.metas[int(ep_of[r])]["instruction"], planner)
             if expert is None:
                 unplanned += 1
                 continue
