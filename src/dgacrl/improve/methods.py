@@ -58,7 +58,7 @@ def loop_policy_updates(profile) -> int:
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("bc", False, None, "bc", "Expert BC: the policy trained on the 25 demos, no self-improvement"),
+    Method("bc", False, None, "bc", "Expert BC: the policy trained on the demos (profile.demos), no self-improvement"),
     Method("bc_matched", False, None, "bc", "Compute-matched BC: the demos alone, for as many policy updates as "
            "the loop's BC stage and extractions add up to", matched_bc=True),
     Method("filtered_bc", True, None, "bc", "Success-filtered BC (RoboCat-style): each iteration adds the "
