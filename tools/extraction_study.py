@@ -228,7 +228,8 @@ def main(argv=None) -> int:
     if args.oracle_offset and args.oracle is None:
         raise SystemExit("--oracle-offset moves the oracle's chunks: add --oracle expert (or reference).")
     policy_overrides = parse_assignments(args.policy_set)
-    if args.planner_set:
+    planner_motion = parse_assignments(args.planner_set)  # PreContactConfig settings of --oracle planner
+    if planner_motion:
         from dataclasses import fields
 
         from dgacrl.improve.precontact import PreContactConfig
@@ -236,7 +237,7 @@ def main(argv=None) -> int:
         if args.oracle != "planner":
             raise SystemExit("--planner-set sets the planner's motion: add --oracle planner.")
         known = {f.name for f in fields(PreContactConfig)}
-        unknown = sorted(set(parse_assignments(args.planner_set)) - known)
+        unknown = sorted(set(planner_motion) - known)
         if unknown:
             raise SystemExit(f"--planner-set {unknown}: not PreContactConfig settings; choose from {sorted(known)}.")
     if args.first_seed + args.episodes > TUNE_SEED_BASE + 10_000 or args.first_seed < TUNE_SEED_BASE:
@@ -327,8 +328,7 @@ def main(argv=None) -> int:
             states = relabels["index"] if args.oracle_stride is None else failed_frames(all_set, args.oracle_stride)
         controller = "planner" if args.oracle == "planner" else "expert"
         relabels, oracle_stats = expert_at(states, resume=args.oracle_resume, controller=controller,
-                                           planner=parse_assignments(args.planner_set) if controller == "planner"
-                                           else None)
+                                           planner=planner_motion if controller == "planner" else None)
         if args.oracle_resume == "state" and controller == "expert":
             expert_chunks = relabels["action_chunk"]
         if args.oracle == "reference":
@@ -341,7 +341,7 @@ def main(argv=None) -> int:
         if args.before is not None:
             relabels["repaired"] = relabels["repaired"] & (all_set.frame_step[relabels["index"]] < args.before)
         repair_stats = {"oracle": args.oracle, "resume": args.oracle_resume if controller == "expert" else None,
-                        "planner": parse_assignments(args.planner_set) if controller == "planner" else None,
+                        "planner": planner_motion if controller == "planner" else None,
                         "episodes": args.oracle_episodes, "offset_cm": args.oracle_offset,
                         "before": args.before, "stride": args.oracle_stride, **oracle_stats.as_dict()}
         print(f"expert oracle: {repair_stats}", flush=True)

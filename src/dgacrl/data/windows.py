@@ -137,14 +137,18 @@ class EpisodeWindows(Dataset):
         if self._row is None:  # in memory: the stored tensor itself for index=None
             return self._parts[0][key] if index is None else self._parts[0][key][torch.as_tensor(index, dtype=torch.long)]
         idx = torch.arange(len(self)) if index is None else torch.as_tensor(index, dtype=torch.long)
-        rows, part = self._row[idx], self._part[idx]
         if len(self._parts) == 1:
-            return self._parts[0][key][rows]
+            return self._parts[0][key][self._row[idx]]
+        part = self._part[idx]
+        return self._take(key, idx, [(p, part == p) for p in range(len(self._parts))])
+
+    def _take(self, key: str, idx: torch.Tensor, masks: list) -> torch.Tensor:
+        """``key`` at global frame indices ``idx`` read from several splits' storages: ``masks`` ``[(split, mask over
+        idx's leading dims)]`` say which split holds which entries."""
         first = self._parts[0][key]
         out = torch.empty((*idx.shape, *first.shape[1:]), dtype=first.dtype)
-        for p, frames in enumerate(self._parts):
-            m = part == p
-            out[m] = frames[key][rows[m]]
+        for p, m in masks:
+            out[m] = self._parts[p][key][self._row[idx[m]]]
         return out
 
     def __len__(self) -> int:
@@ -160,25 +164,13 @@ class EpisodeWindows(Dataset):
     def __getitems__(self, indices) -> TensorDict:
         """Gather a batch of windows ``[B]`` for global frame indices."""
         g = torch.as_tensor(indices, dtype=torch.long)
-        if self._row is None:
+        if self._row is None or len(self._parts) == 1:
             return self._gather(g, self.field)
-        # in place: every frame of a window lies in its episode's split, so each split's windows are gathered
-        # from its storage alone, then put back in the order asked
+        # from several splits: every frame of a window lies in its episode's split, so one mask per split over
+        # the batch serves every field the window reads
         part = self._part[g]
-        if len(self._parts) == 1 or bool((part == part[0]).all()):
-            frames, rows = self._parts[int(part[0]) if len(g) else 0], self._row
-            return self._gather(g, lambda key, idx: frames[key][rows[idx]])
-        masks = [(self._parts[p], part == p) for p in part.unique().tolist()]
-        rows = self._row
-
-        def take(key, idx):  # idx [B, ...]: window b's frames all in split part[b]
-            first = masks[0][0][key]
-            out = torch.empty((*idx.shape, *first.shape[1:]), dtype=first.dtype)
-            for frames, m in masks:
-                out[m] = frames[key][rows[idx[m]]]
-            return out
-
-        return self._gather(g, take)
+        masks = [(p, part == p) for p in part.unique().tolist()]
+        return self._gather(g, lambda key, idx: self._take(key, idx, masks))
 
     def _gather(self, g: torch.Tensor, take) -> TensorDict:
         """The windows ``[B]`` at global frame indices ``g``; ``take(key, index)`` reads a field's frames."""

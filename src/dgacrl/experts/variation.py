@@ -37,8 +37,8 @@ from dataclasses import replace
 import numpy as np
 
 from dgacrl import keys
-from dgacrl.geometry import CLOSURE, close_hands
 from dgacrl.experts.waypoints import Phase, WaypointExpert
+from dgacrl.geometry import CLOSURE, close_hands
 
 EVENTS = ("retarget", "closure_early", "closure_late", "near_miss", "regrasp", "drop")
 #: phases that move the hand through free space (re-targeting them does not touch an object)

@@ -415,21 +415,17 @@ def training_repairs(store, all_set: EpisodeWindows, relabels: dict) -> tuple:
     from the store's D_repair (``data/experience.repair_labels``), or ``(None, None)`` when it is empty. Raises if
     D_repair is not this iteration's relabeling ``relabels`` (other windows or other repaired flags), e.g. a store
     changed behind a resumed iteration."""
-    from dgacrl.data.experience import ExperienceStoreError, repair_labels
+    from dgacrl.data.experience import ExperienceStoreError, repair_labels, window_index
 
     repairs = store.repairs()
     if not repairs.batch_size[0] and not len(relabels["index"]):
         return None, None
     chunk, relabeled = repair_labels(all_set, repairs)
-    expected = torch.zeros(len(all_set), dtype=torch.bool)
-    expected[relabels["index"]] = relabels["repaired"].to(torch.bool)
-    stored = torch.zeros(len(all_set), dtype=torch.bool)
+    stored, listed, expected = (torch.zeros(len(all_set), dtype=torch.bool) for _ in range(3))
     if repairs.batch_size[0]:
-        from dgacrl.data.experience import window_index
-
         stored[window_index(all_set, repairs[keys.EPISODE], repairs[keys.STEP])] = True
-    listed = torch.zeros(len(all_set), dtype=torch.bool)
     listed[relabels["index"]] = True
+    expected[relabels["index"]] = relabels["repaired"].to(torch.bool)
     if not torch.equal(stored, listed) or not torch.equal(relabeled, expected):
         raise ExperienceStoreError(
             f"D_repair of the store at {store.root} holds {int(stored.sum())} windows ({int(relabeled.sum())} "

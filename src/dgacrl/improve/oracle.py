@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from dgacrl import keys
-from dgacrl.geometry import close_hands
 from dgacrl.data.windows import EpisodeWindows
+from dgacrl.geometry import close_hands
 
 #: per task, the expert phase (``Phase.name``) resumed at each subgoal index (``TaskStatus.subgoal``)
 RESUME_PHASE = {"box": ("approach", "transport", "lower")}

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dgacrl import keys
-from dgacrl.geometry import CLOSURE, close_hands
 from dgacrl.experts.variation import EVENTS, VariedExpert
 from dgacrl.experts.waypoints import Phase, WaypointExpert
+from dgacrl.geometry import CLOSURE, close_hands
 from dgacrl.improve.affordances import ContactTarget, scene_objects
 
 
